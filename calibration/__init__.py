@@ -1,0 +1,1 @@
+"""Rig calibration: camera, trackers, exoskeleton, FSR."""

@@ -1,0 +1,1 @@
+"""Capture: host clock, recorder and episode files."""

@@ -1,0 +1,314 @@
+"""The scripted demonstration every emulator reads, so that all simulated streams agree.
+
+One `Scene` is a deterministic function of (seed, time): a right hand reaches for a cup on
+the table, closes on it, lifts it, pours into a second container, puts it back and lets go,
+once per cycle. It gives the wrist pose (trackers), the 22 Sharpa joints (encoders), the
+fingertip contact forces and ADC counts (FSR) and fingertip points plus object geometry (the
+camera renderer). Plausible, smooth and repeatable; not a physics engine.
+
+Frames (DESIGN.md section 8): `world` is the reference tracker on the table (z up, table at
+z = 0); `wrist` has x along the fingers, z out of the palm; trackers report poses in the
+tracking system's own frame `lighthouse`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+
+#: The Sharpa Wave reference joint order (shared/reference/README.md).
+JOINT_NAMES = (
+    "thumb_CMC_FE", "thumb_CMC_AA", "thumb_MCP_FE", "thumb_MCP_AA", "thumb_IP",
+    "index_MCP_FE", "index_MCP_AA", "index_PIP", "index_DIP",
+    "middle_MCP_FE", "middle_MCP_AA", "middle_PIP", "middle_DIP",
+    "ring_MCP_FE", "ring_MCP_AA", "ring_PIP", "ring_DIP",
+    "pinky_CMC", "pinky_MCP_FE", "pinky_MCP_AA", "pinky_PIP", "pinky_DIP",
+)  # fmt: skip
+#: Joint limits of the Sharpa Wave right hand (rad), same order.
+JOINT_LOWER = np.concatenate(
+    [
+        [-0.1745, -0.3491, -0.5236, -0.3491, 0.0],
+        [-0.1745, -0.3491, 0.0, 0.0] * 3,
+        [0.0, -0.1745, -0.3491, 0.0, 0.0],
+    ]
+)
+JOINT_UPPER = np.concatenate(
+    [
+        [1.9199, 0.3491, 1.3963, 0.3491, 1.7453],
+        [1.5708, 0.3491, 1.7453, 1.3963] * 3,
+        [0.2618, 1.5708, 0.3491, 1.7453, 1.3963],
+    ]
+)
+#: Joint indices of each finger (the little finger has its extra CMC joint first).
+FINGER_JOINTS = (
+    (0, 1, 2, 3, 4),
+    (5, 6, 7, 8),
+    (9, 10, 11, 12),
+    (13, 14, 15, 16),
+    (17, 18, 19, 20, 21),
+)
+
+CUP_RADIUS = 0.04
+CUP_HEIGHT = 0.12
+ADC_MAX = 4095  # 12-bit FSR ADC
+
+# Hand open and fully closed (fist) postures; a finger stops where it meets the cup.
+_Q_OPEN = np.concatenate(
+    [
+        [0.35, 0.10, 0.10, 0.00, 0.10],
+        [0.10, 0.05, 0.10, 0.05],
+        [0.10, 0.00, 0.10, 0.05],
+        [0.10, -0.05, 0.10, 0.05],
+        [0.05, 0.10, -0.10, 0.10, 0.05],
+    ]
+)
+_Q_FIST = np.concatenate(
+    [
+        [1.60, 0.25, 1.20, 0.10, 1.50],
+        [1.50, -0.05, 1.65, 1.30],
+        [1.50, 0.00, 1.65, 1.30],
+        [1.50, 0.05, 1.65, 1.30],
+        [0.25, 1.50, 0.10, 1.65, 1.30],
+    ]
+)
+# Closure at which each finger touches the cup (little finger barely reaches it).
+_CONTACT_AT = np.array([0.42, 0.38, 0.36, 0.40, 0.55])
+_FULL_GRIP_N = np.array([7.0, 5.0, 5.5, 4.0, 2.0])  # contact force at full closure, N
+_LOAD_GRIP_N = 1.5  # extra grip while the cup is carried (its weight)
+
+# Wrist orientation for a side grasp: fingers along world +x, palm facing world +y, so the
+# thumb is on top. Columns are the wrist axes in world.
+_R_GRASP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# Palm centre relative to the wrist origin, and the wrist offset that puts the palm on the
+# cup's side wall.
+_GRASP_OFFSET = np.array([-0.075, -(CUP_RADIUS + 0.035), 0.06])
+
+#: Where the trackers sit: the reference tracker in the lighthouse frame, the wrist tracker in
+#: the wrist frame (on the back of the wrist adapter). Both fixed by the rig's mechanics.
+LIGHTHOUSE_T_REFERENCE = np.array(
+    [[0.0, -1.0, 0.0, 1.20], [1.0, 0.0, 0.0, -0.40], [0.0, 0.0, 1.0, 0.85], [0.0, 0.0, 0.0, 1.0]]
+)
+WRIST_T_TRACKER = np.array(
+    [[1.0, 0.0, 0.0, -0.02], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -0.045], [0.0, 0.0, 0.0, 1.0]]
+)
+#: The wrist camera in the wrist frame: behind the knuckles on the back of the hand, looking
+#: along the fingers and tilted 35 degrees towards the palm side (optical z forward, x right).
+_CAM_TILT = np.deg2rad(35.0)
+WRIST_T_CAMERA = np.eye(4)
+WRIST_T_CAMERA[:3, :3] = np.array(  # columns: optical x, y (down), z (forward) in wrist axes
+    [
+        [0.0, -np.sin(_CAM_TILT), np.cos(_CAM_TILT)],
+        [1.0, 0.0, 0.0],
+        [0.0, np.cos(_CAM_TILT), np.sin(_CAM_TILT)],
+    ]
+)
+WRIST_T_CAMERA[:3, 3] = [0.02, 0.0, -0.04]
+
+
+def _smoothstep(s: np.ndarray | float) -> np.ndarray | float:
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _keyframes(p: float, times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Value at phase `p`, blending keyframe values with a smoothstep between neighbours."""
+    i = int(np.clip(np.searchsorted(times, p, side="right") - 1, 0, len(times) - 2))
+    s = _smoothstep((p - times[i]) / (times[i + 1] - times[i]))
+    return values[i] + (values[i + 1] - values[i]) * s
+
+
+def pose_matrix(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """4x4 homogeneous transform from a position and an x, y, z, w quaternion."""
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
+    t[:3, 3] = position
+    return t
+
+
+def matrix_pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, quaternion x, y, z, w) of a 4x4 transform."""
+    return t[:3, 3].copy(), Rotation.from_matrix(t[:3, :3]).as_quat()
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What varies between simulated demonstrations."""
+
+    seed: int = 0
+    cycle_s: float = 8.0  # one reach-grasp-pour-place-release cycle
+
+
+class Scene:
+    """Deterministic demonstration: every query is a pure function of (seed, t seconds)."""
+
+    def __init__(self, config: SceneConfig | None = None) -> None:
+        self.config = config or SceneConfig()
+        rng = np.random.default_rng(self.config.seed)
+        self.cup_home = np.array([0.35, 0.0, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
+        self.target = np.array([0.35, 0.25, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
+        self.pour_angle = rng.uniform(1.5, 1.9)  # rad about the forearm axis
+        self._contact_at = _CONTACT_AT + rng.uniform(-0.03, 0.03, 5)
+        self._grip = _FULL_GRIP_N * rng.uniform(0.8, 1.2, 5)
+        # Physiological tremor: a few slow sines per axis with seeded phases.
+        self._tremor_f = rng.uniform(0.3, 1.7, (3, 3))
+        self._tremor_ph = rng.uniform(0, 2 * np.pi, (3, 3))
+        self._finger_ph = rng.uniform(0, 2 * np.pi, 22)
+        # Contact centroid on each fingertip pad (u across, v along), in region units.
+        self._centroid = rng.uniform(-0.15, 0.15, (5, 2))
+        self._rest = rng.integers(40, 120, 20)
+        self._build_keyframes()
+
+    def _build_keyframes(self) -> None:
+        g = self.cup_home + _GRASP_OFFSET
+        t = self.target + _GRASP_OFFSET + np.array([0.0, -0.02, 0.12])
+        home = g + np.array([-0.15, -0.08, 0.10])
+        pre = g + np.array([-0.04, -0.04, 0.02])
+        lift = g + np.array([0.0, 0.0, 0.10])
+        # keyframes: reach, pre-grasp, grasp, (close), lift, carry, pour, back, return, place,
+        # (open), home
+        self._p_times = np.array(
+            [0.0, 0.10, 0.16, 0.26, 0.36, 0.46, 0.60, 0.68, 0.78, 0.84, 0.90, 1.0]
+        )
+        self._p_values = np.array([home, pre, g, g, lift, t, t, t, lift, g, g, home])
+        self._c_times = np.array([0.0, 0.17, 0.25, 0.84, 0.90, 1.0])
+        self._c_values = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+        self._a_times = np.array([0.0, 0.47, 0.58, 0.67, 1.0])
+        self._a_values = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+        grasp = np.eye(4)
+        grasp[:3, :3] = _R_GRASP
+        grasp[:3, 3] = g
+        cup = np.eye(4)
+        cup[:3, 3] = self.cup_home
+        self._wrist_t_cup = np.linalg.inv(grasp) @ cup
+
+    def phase(self, t: float) -> float:
+        """Where in the cycle time `t` falls, in [0, 1)."""
+        return (t / self.config.cycle_s) % 1.0
+
+    def closure(self, t: float) -> float:
+        """How far the hand is commanded to close: 0 open, 1 fully gripping."""
+        return float(_keyframes(self.phase(t), self._c_times, self._c_values))
+
+    def carrying(self, t: float) -> bool:
+        """Whether the cup is off the table (held and lifted)."""
+        p = self.phase(t)
+        return 0.26 < p < 0.84 and self.closure(t) > 0.9
+
+    def cup_pose(self, t: float) -> np.ndarray:
+        """4x4 pose of the cup (base centre, z along its axis) in world.
+
+        On the table it stands at its home; while carried it moves rigidly with the wrist.
+        """
+        if not self.carrying(t):
+            out = np.eye(4)
+            out[:3, 3] = self.cup_home
+            return out
+        return self.wrist_pose(t) @ self._wrist_t_cup
+
+    def wrist_pose(self, t: float) -> np.ndarray:
+        """4x4 pose of the wrist in world (the reference tracker frame)."""
+        p = self.phase(t)
+        pos = _keyframes(p, self._p_times, self._p_values)
+        pour = float(_keyframes(p, self._a_times, self._a_values)) * self.pour_angle
+        tw = 2 * np.pi * self._tremor_f * t + self._tremor_ph
+        pos = pos + 0.0015 * np.sin(tw[0]).sum() / 3 * np.array([1.0, 0.6, 0.4])
+        tilt = 0.01 * np.sin(tw[1])
+        rot = _R_GRASP @ Rotation.from_rotvec([-pour + tilt[0], tilt[1], tilt[2]]).as_matrix()
+        out = np.eye(4)
+        out[:3, :3] = rot
+        out[:3, 3] = pos
+        return out
+
+    def joints(self, t: float) -> np.ndarray:
+        """The 22 hand joint angles (rad) in Sharpa reference order, within the limits."""
+        c = self.closure(t)
+        reach = np.empty(22)
+        for f, idx in enumerate(FINGER_JOINTS):
+            reach[list(idx)] = min(c, self._contact_at[f])
+        reach = reach / max(self._contact_at.max(), 1e-9)
+        q = _Q_OPEN + (_Q_FIST - _Q_OPEN) * reach * 0.9
+        q = q + 0.01 * np.sin(2 * np.pi * 0.7 * t + self._finger_ph)
+        return np.clip(q, JOINT_LOWER, JOINT_UPPER)
+
+    def contact_force(self, t: float) -> np.ndarray:
+        """Normal force (N) on each of the 4 FSR regions of each fingertip, shape (5, 4)."""
+        c = self.closure(t)
+        squeeze = np.clip(c - self._contact_at, 0.0, None) / (1.0 - self._contact_at)
+        total = self._grip * squeeze**1.5
+        if self.carrying(t):
+            total = total + _LOAD_GRIP_N * (squeeze > 0)
+        # Regions: 0 distal-radial, 1 distal-ulnar, 2 proximal-radial, 3 proximal-ulnar.
+        grid = np.array([[-0.5, 0.5], [0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
+        pour = float(_keyframes(self.phase(t), self._a_times, self._a_values))
+        centroid = self._centroid + np.array([0.0, 0.25 * pour])  # the cup's weight rolls it
+        d2 = ((grid[None, :, :] - centroid[:, None, :]) ** 2).sum(-1)
+        w = np.exp(-d2 / 0.5)
+        w = w / w.sum(1, keepdims=True)
+        return total[:, None] * w
+
+    def fsr_counts(self, t: float) -> np.ndarray:
+        """Noise-free ADC counts of the 20 taxels (finger-major), as the board reads them.
+
+        An FSR in a voltage divider: conductance grows about linearly with force, so the
+        counts saturate as F / (F + F_half).
+        """
+        f = self.contact_force(t).reshape(20)
+        span = ADC_MAX - self._rest
+        return (self._rest + span * f / (f + 6.0)).astype(np.uint16)
+
+    def fingertips(self, t: float) -> np.ndarray:
+        """Approximate fingertip positions (5, 3) in the wrist frame, for drawing the hand."""
+        return finger_points(self.joints(t))[:, -1, :]
+
+    def tracker_pose(self, role: str, t: float) -> np.ndarray:
+        """4x4 pose of tracker `role` ("reference" or "wrist") in the lighthouse frame."""
+        if role == "reference":
+            return LIGHTHOUSE_T_REFERENCE.copy()
+        if role == "wrist":
+            return LIGHTHOUSE_T_REFERENCE @ self.wrist_pose(t) @ WRIST_T_TRACKER
+        raise ValueError(f"unknown tracker role {role!r}; expected 'reference' or 'wrist'")
+
+
+# Finger chains for drawing: MCP base in the wrist frame, finger direction in the palm plane,
+# phalanx lengths (m). Flexion curls towards +z (the palm side).
+_FINGER_BASE = np.array(
+    [[0.035, -0.030, 0.010], [0.095, -0.028, 0.0], [0.098, -0.005, 0.0],
+     [0.094, 0.016, 0.0], [0.086, 0.035, 0.0]]
+)  # fmt: skip
+_FINGER_DIR = np.deg2rad([-40.0, -4.0, 0.0, 4.0, 9.0])
+_PHALANX = np.array(
+    [[0.045, 0.035, 0.030], [0.045, 0.026, 0.022], [0.050, 0.030, 0.023],
+     [0.047, 0.028, 0.022], [0.038, 0.022, 0.020]]
+)  # fmt: skip
+
+
+def finger_points(q: np.ndarray) -> np.ndarray:
+    """Joint and tip points of each finger (5, 4, 3) in the wrist frame for joint vector q.
+
+    A drawing model only (planar chains with abduction), not the Sharpa kinematics.
+    """
+    pts = np.zeros((5, 4, 3))
+    for f, idx in enumerate(FINGER_JOINTS):
+        if f == 0:
+            flex = [q[0] * 0.5 + q[2] * 0.5, q[2], q[4]]
+            abd = q[1] + q[3]
+        elif f == 4:
+            flex = [q[18], q[20], q[21]]
+            abd = q[19]
+        else:
+            flex = [q[idx[0]], q[idx[2]], q[idx[3]]]
+            abd = q[idx[1]]
+        yaw = _FINGER_DIR[f] + abd
+        along = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        p = _FINGER_BASE[f].copy()
+        pts[f, 0] = p
+        phi = 0.0
+        for k in range(3):
+            phi += flex[k]
+            p = p + _PHALANX[f, k] * (np.cos(phi) * along + np.array([0.0, 0.0, np.sin(phi)]))
+            pts[f, k + 1] = p
+    return pts

@@ -1,0 +1,1 @@
+"""Hand kinematics and retargeting to the Sharpa Wave hand."""

@@ -1,0 +1,1 @@
+"""Training data, the UVTA model and the policy runner."""
