@@ -1,0 +1,96 @@
+"""The scripted demonstration: deterministic, within limits, and consistent across streams."""
+
+import numpy as np
+
+from drivers.scene import (
+    ADC_MAX,
+    JOINT_LOWER,
+    JOINT_NAMES,
+    JOINT_UPPER,
+    LIGHTHOUSE_T_REFERENCE,
+    WRIST_T_CAMERA,
+    WRIST_T_TRACKER,
+    Scene,
+    SceneConfig,
+    finger_points,
+    matrix_pose,
+    pose_matrix,
+)
+
+TIMES = np.linspace(0.0, 16.0, 641)
+
+
+def test_same_seed_same_demonstration_other_seed_differs() -> None:
+    a, b, c = Scene(SceneConfig(seed=4)), Scene(SceneConfig(seed=4)), Scene(SceneConfig(seed=5))
+    for t in (0.3, 2.1, 4.4):
+        assert np.array_equal(a.joints(t), b.joints(t))
+        assert np.array_equal(a.fsr_counts(t), b.fsr_counts(t))
+        assert np.array_equal(a.wrist_pose(t), b.wrist_pose(t))
+    assert not np.array_equal(a.wrist_pose(2.1), c.wrist_pose(2.1))
+
+
+def test_joints_stay_within_the_sharpa_limits() -> None:
+    s = Scene()
+    q = np.array([s.joints(t) for t in TIMES])
+    assert q.shape == (len(TIMES), len(JOINT_NAMES)) == (641, 22)
+    assert (q >= JOINT_LOWER).all() and (q <= JOINT_UPPER).all()
+
+
+def test_motion_is_smooth() -> None:
+    s = Scene()
+    dt = TIMES[1] - TIMES[0]
+    pos = np.array([s.wrist_pose(t)[:3, 3] for t in TIMES])
+    q = np.array([s.joints(t) for t in TIMES])
+    assert np.abs(np.diff(pos, axis=0)).max() / dt < 1.5  # m/s, a human reach
+    assert np.abs(np.diff(q, axis=0)).max() / dt < 15.0  # rad/s
+
+
+def test_pressure_only_while_the_hand_is_closed_on_the_cup() -> None:
+    s = Scene()
+    for t in TIMES:
+        counts = s.fsr_counts(t)
+        assert counts.dtype == np.uint16 and counts.shape == (20,)
+        assert counts.max() <= ADC_MAX
+        touching = s.contact_force(t).sum() > 0
+        if s.closure(t) < 0.3:
+            assert not touching
+        if s.carrying(t):
+            assert touching and counts[:4].max() > 500  # thumb presses while carrying
+
+
+def test_cup_moves_with_the_wrist_while_carried() -> None:
+    s = Scene()
+    carried = [t for t in TIMES[TIMES < 8.0] if s.carrying(t)]  # the first cycle's carry
+    assert carried
+    t0, t1 = carried[0], carried[len(carried) // 2]
+    rel0 = np.linalg.inv(s.wrist_pose(t0)) @ s.cup_pose(t0)
+    rel1 = np.linalg.inv(s.wrist_pose(t1)) @ s.cup_pose(t1)
+    assert np.allclose(rel0, rel1, atol=1e-9)
+    assert s.cup_pose(t1)[2, 3] > 0.05  # lifted off the table
+
+
+def test_tracker_poses_compose_to_the_wrist_pose() -> None:
+    s = Scene()
+    t = 3.3
+    ref = s.tracker_pose("reference", t)
+    wrist = s.tracker_pose("wrist", t)
+    assert np.allclose(ref, LIGHTHOUSE_T_REFERENCE)
+    assert np.allclose(np.linalg.inv(ref) @ wrist, s.wrist_pose(t) @ WRIST_T_TRACKER)
+
+
+def test_fixed_transforms_are_rigid() -> None:
+    for t in (WRIST_T_CAMERA, WRIST_T_TRACKER, LIGHTHOUSE_T_REFERENCE):
+        r = t[:3, :3]
+        assert np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
+
+
+def test_pose_round_trip() -> None:
+    t = Scene().wrist_pose(5.0)
+    p, q = matrix_pose(t)
+    assert np.allclose(pose_matrix(p, q), t)
+
+
+def test_finger_points_curl_towards_the_palm() -> None:
+    open_tips = finger_points(np.zeros(22))[:, -1]
+    fist = finger_points(JOINT_UPPER * 0.4)[:, -1]
+    assert (fist[1:, 2] > open_tips[1:, 2] + 0.03).all()  # fingertips move to +z (palm side)
