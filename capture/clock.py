@@ -1,0 +1,121 @@
+"""Per-stream capture-time estimation on the one host clock (DESIGN.md section 4).
+
+Arrival time is not capture time: USB and CAN delivery add a delay that is never negative and
+often large (batching, scheduling). The device's own counter is regular but runs on its own
+oscillator. So, per stream, fit host = t_dev + a + s * t_dev from the *lower envelope* of
+d = arrival - t_dev (the samples that were delayed least), then subtract the constant
+transport latency measured for the device. The envelope is tracked as the minimum of d in
+short bins; a least-squares line through the bin minima of the last ~30 s gives offset and
+skew. A sample below the line proves the line too high, so the offset drops at once.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """Tuning of one stream's estimator."""
+
+    bin_s: float = 0.5  # envelope resolution: minimum of d per bin
+    window_s: float = 30.0  # bins used for the offset + skew fit
+    latency_ns: int = 0  # constant transport latency of this device, from calibration
+    reset_s: float = 0.5  # a sample further than this off the line is a discontinuity
+    min_fit_bins: int = 4  # below this, skew is taken as 0
+
+
+@dataclass
+class ClockState:
+    """What the estimator currently believes, for diagnostics."""
+
+    offset_ns: float  # a, at the anchor
+    skew_ppm: float  # device clock rate against the host's, ppm (positive: device fast)
+    bins: int
+    resets: int
+    drops: int  # times a sample fell below the line and moved it down
+
+
+class CaptureClock:
+    """Maps (device time, host arrival) of one stream to an estimated host capture time."""
+
+    def __init__(self, config: ClockConfig | None = None) -> None:
+        self.config = config or ClockConfig()
+        self._bin_ns = int(self.config.bin_s * 1e9)
+        self._keep = max(2, int(self.config.window_s / self.config.bin_s))
+        self.resets = 0
+        self.drops = 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self._anchor_dev: int | None = None  # device time all x are relative to
+        self._anchor_d = 0  # d at the anchor, so the fitted values stay small floats
+        self._bins: deque[tuple[float, float]] = deque()  # closed bins: (x at min, d min)
+        self._cur_bin: int | None = None
+        self._cur: tuple[float, float] | None = None
+        self._a = 0.0  # offset of the line at x = 0, relative to _anchor_d
+        self._s = 0.0  # skew (dimensionless)
+
+    def reset(self) -> None:
+        """Forget the fit: call when the device clock restarted or the stream reconnected."""
+        self._clear()
+        self.resets += 1
+
+    def state(self) -> ClockState:
+        """The current fit, for /diagnostics."""
+        return ClockState(
+            offset_ns=self._anchor_d + self._a,
+            skew_ppm=(1.0 / (1.0 + self._s) - 1.0) * 1e6,
+            bins=len(self._bins),
+            resets=self.resets,
+            drops=self.drops,
+        )
+
+    def update(self, device_time_ns: int, arrival_ns: int) -> int:
+        """Estimated host capture time (ns, host monotonic clock) of one sample."""
+        if self._anchor_dev is None:
+            self._anchor_dev = device_time_ns
+            self._anchor_d = arrival_ns - device_time_ns
+        x = float(device_time_ns - self._anchor_dev)
+        d = float(arrival_ns - device_time_ns - self._anchor_d)
+        line = self._a + self._s * x
+        if abs(d - line) > self.config.reset_s * 1e9 or x < -self._bin_ns:
+            # Device clock jumped (reset, replug with a new epoch) or host was stalled for
+            # longer than any plausible delivery delay: start the fit again from here.
+            self.reset()
+            return self.update(device_time_ns, arrival_ns)
+        if d < line:
+            if self._cur is not None or self._bins:
+                self.drops += 1
+            self._a = d - self._s * x
+            line = d
+        self._add_to_bin(x, d)
+        return device_time_ns + self._anchor_d + round(line) - self.config.latency_ns
+
+    def _add_to_bin(self, x: float, d: float) -> None:
+        b = int(x // self._bin_ns)
+        if b != self._cur_bin:
+            if self._cur is not None:
+                self._bins.append(self._cur)
+                while len(self._bins) > self._keep:
+                    self._bins.popleft()
+                self._refit()
+            self._cur_bin = b
+            self._cur = (x, d)
+        elif d < self._cur[1]:  # type: ignore[index]
+            self._cur = (x, d)
+
+    def _refit(self) -> None:
+        pts = np.asarray(self._bins)
+        if len(pts) < self.config.min_fit_bins:
+            self._s = 0.0
+            self._a = float(pts[:, 1].min())
+            return
+        s, a = np.polyfit(pts[:, 0], pts[:, 1], 1)
+        self._s, self._a = float(s), float(a)
+        # Keep the line under the envelope points it was fitted to, so that the latency
+        # calibration is referenced to the least-delayed samples and not their mean.
+        self._a += float((pts[:, 1] - (self._a + self._s * pts[:, 0])).min())
