@@ -152,6 +152,10 @@ class Device(abc.ABC):
 
     #: stream name used on every sample, e.g. "fsr", "exo", "camera/wrist"
     stream: str
+    #: what `Sample.device_time_ns` is: "device" (the device's own oscillator: capture maps
+    #: it to the host clock), "host" (already host monotonic ns, e.g. V4L2 buffer stamps or
+    #: the host's SYNC send time) or "none" (always None: arrival time is all there is)
+    device_clock: str = "device"
 
     def __init__(self, stream: str) -> None:
         self.stream = stream

@@ -96,14 +96,15 @@ WRIST_T_TRACKER = np.array(
     [[1.0, 0.0, 0.0, -0.02], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -0.045], [0.0, 0.0, 0.0, 1.0]]
 )
 #: The wrist camera in the wrist frame: behind the knuckles on the back of the hand, looking
-#: along the fingers and tilted 35 degrees towards the palm side (optical z forward, x right).
+#: along the fingers and tilted 35 degrees towards the palm side (optical z forward, y down
+#: along wrist +y, so that in the side grasp the table is at the bottom of the image).
 _CAM_TILT = np.deg2rad(35.0)
 WRIST_T_CAMERA = np.eye(4)
 WRIST_T_CAMERA[:3, :3] = np.array(  # columns: optical x, y (down), z (forward) in wrist axes
     [
-        [0.0, -np.sin(_CAM_TILT), np.cos(_CAM_TILT)],
-        [1.0, 0.0, 0.0],
-        [0.0, np.cos(_CAM_TILT), np.sin(_CAM_TILT)],
+        [np.sin(_CAM_TILT), 0.0, np.cos(_CAM_TILT)],
+        [0.0, 1.0, 0.0],
+        [-np.cos(_CAM_TILT), 0.0, np.sin(_CAM_TILT)],
     ]
 )
 WRIST_T_CAMERA[:3, 3] = [0.02, 0.0, -0.04]
