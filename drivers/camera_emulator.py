@@ -87,8 +87,9 @@ class PacedSource(FrameSource):
     def _close_media(self) -> None:
         """Release the underlying media."""
 
-    def _produce(self, counter: int, deliver: bool) -> bytes | None:
-        """JPEG bytes of the next frame (may be b"" when not delivered); None at the end."""
+    def _produce(self, counter: int, capture_ns: int, deliver: bool) -> bytes | None:
+        """JPEG bytes of the frame captured at `capture_ns` (may be b"" when not delivered);
+        None at the end."""
         raise NotImplementedError
 
     # -- FrameSource -------------------------------------------------------------------------
@@ -160,7 +161,7 @@ class PacedSource(FrameSource):
         elif self._drop_pending:
             self._drop_pending -= 1
             lost = "dropped"
-        jpeg = self._produce(counter, deliver=not lost)
+        jpeg = self._produce(counter, capture, deliver=not lost)
         if jpeg is None:  # end of a non-looping file
             self._counter -= 1
             self._ended = True
@@ -236,7 +237,7 @@ class VideoFileSource(PacedSource):
             self._cap.release()
             self._cap = None
 
-    def _produce(self, counter: int, deliver: bool) -> bytes | None:
+    def _produce(self, counter: int, capture_ns: int, deliver: bool) -> bytes | None:
         if self._cap is None:
             return None
         ok = self._cap.grab()
@@ -260,7 +261,8 @@ class RenderedSource(PacedSource):
     """The scripted scene seen by a synthetic fisheye camera, JPEG-encoded per frame.
 
     Frame k shows scene time `start_t + k / fps`, so a seed and a frame counter give the
-    same bytes every run.
+    same bytes every run; with `scene_t0_ns` (host monotonic ns of scene time 0, shared with
+    the other emulators) a frame shows the scene at its capture time instead.
     """
 
     def __init__(
@@ -272,6 +274,7 @@ class RenderedSource(PacedSource):
         intrinsics: FisheyeIntrinsics | None = None,
         start_t: float = 0.0,
         quality: int = 90,
+        scene_t0_ns: int | None = None,
         **paced: object,
     ) -> None:
         super().__init__(fps, **paced)  # type: ignore[arg-type]
@@ -280,6 +283,7 @@ class RenderedSource(PacedSource):
         self.width, self.height = self.intrinsics.width, self.intrinsics.height
         self.start_t = start_t
         self.quality = quality
+        self.scene_t0_ns = scene_t0_ns
 
     def describe(self) -> str:
         return f"rendered fisheye {self.width}x{self.height} at {self.fps:g} fps"
@@ -289,8 +293,12 @@ class RenderedSource(PacedSource):
         img = self.renderer.render(t)
         return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])[1].tobytes()
 
-    def _produce(self, counter: int, deliver: bool) -> bytes | None:
-        return self.render_jpeg(self.start_t + counter / self.fps) if deliver else b""
+    def _produce(self, counter: int, capture_ns: int, deliver: bool) -> bytes | None:
+        if not deliver:
+            return b""
+        if self.scene_t0_ns is not None:  # one scene clock shared with the other emulators
+            return self.render_jpeg((capture_ns - self.scene_t0_ns) / _NS)
+        return self.render_jpeg(self.start_t + counter / self.fps)
 
 
 def write_mjpg_video(

@@ -46,6 +46,7 @@ class EmulatorConfig:
     calibration: ExoCalibration = field(default_factory=ExoCalibration)  # how it is mounted
     noise_counts: int = 1  # uniform encoder noise, +-counts
     heartbeat_hz: float = 1.0
+    scene_t0: float | None = None  # time.monotonic() of scene time 0; None: emulator start
 
 
 @dataclass
@@ -81,7 +82,7 @@ class NodeSet:
         self._scene = Scene(SceneConfig(seed=cfg.seed))
         self._rng = np.random.default_rng(cfg.seed + 1)
         self._lock = threading.Lock()
-        self.t0 = time.monotonic()
+        self.t0 = time.monotonic() if cfg.scene_t0 is None else cfg.scene_t0
         self._silent_until: dict[int, float] = {}
         self._duplicate: set[int] = set()
         self._drop: Counter[int] = Counter()

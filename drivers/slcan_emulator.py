@@ -222,7 +222,8 @@ class SlcanEmulator:
         }
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "drivers.slcan_emulator", "--seed", str(cfg.seed),
-             "--nodes", nodes, "--noise", str(cfg.noise_counts), "--calibration", str(cal)],
+             "--nodes", nodes, "--noise", str(cfg.noise_counts), "--calibration", str(cal)]
+            + ([] if cfg.scene_t0 is None else ["--scene-t0", repr(cfg.scene_t0)]),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1, env=env,
         )  # fmt: skip
         line = self._proc.stdout.readline().split()  # type: ignore[union-attr]
@@ -295,10 +296,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--nodes", default="1,2,3,4,5,6")
     p.add_argument("--noise", type=int, default=1, help="encoder noise, +-counts")
     p.add_argument("--calibration", help="TOML file with the emulated mounting zero/direction")
+    p.add_argument("--scene-t0", type=float, help="time.monotonic() of scene time 0")
     a = p.parse_args(argv)
     cal = ExoCalibration.load(a.calibration) if a.calibration else ExoCalibration()
     nodes = tuple(int(n) for n in a.nodes.split(","))
-    cfg = EmulatorConfig(seed=a.seed, nodes=nodes, calibration=cal, noise_counts=a.noise)
+    cfg = EmulatorConfig(
+        seed=a.seed, nodes=nodes, calibration=cal, noise_counts=a.noise, scene_t0=a.scene_t0
+    )
     with contextlib.suppress(BrokenPipeError):  # the controlling process went away
         serve(NodeSet(cfg), sys.stdin.fileno(), sys.stdout)
 

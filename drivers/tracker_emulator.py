@@ -262,7 +262,9 @@ class SyntheticChildTrackerSource(ChildTrackerSource):
         log_path: str | Path | None = None,
         seed: int = 0,
         backoff_s: tuple[float, float] = (0.2, 5.0),
+        scene_t0_ns: int | None = None,
     ) -> None:
+        self.scene_t0_ns = scene_t0_ns  # host monotonic ns of scene time 0; None: at start
         serials = serials or dict(DEFAULT_SERIALS)
         config = config or TrackerConfig({s: r for r, s in serials.items()}, backend="synthetic")
         options = {
@@ -275,8 +277,8 @@ class SyntheticChildTrackerSource(ChildTrackerSource):
         super().__init__(config, SYNTHETIC_CHILD_TARGET, options, backoff_s=backoff_s)
 
     def start(self, sink: SampleSink) -> None:
-        """Start the emulated child; scene time 0 is now."""
-        self._options["t0_ns"] = monotonic_ns()
+        """Start the emulated child; scene time 0 is `scene_t0_ns`, or now."""
+        self._options["t0_ns"] = monotonic_ns() if self.scene_t0_ns is None else self.scene_t0_ns
         super().start(sink)
 
     def crash_child(self, how: str = "SIGSEGV") -> bool:
