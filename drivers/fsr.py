@@ -1,0 +1,540 @@
+"""The FSR fingertip ADC board over serial: frame codec, stream decoder and driver.
+
+Wire format (DESIGN.md section 3): little-endian frames ending in a CRC-16/CCITT-FALSE over
+the bytes before it, COBS-encoded and terminated by 0x00. The board streams samples from
+power-up; commands are sent but replies are never waited for (older firmware ignores them).
+"""
+
+from __future__ import annotations
+
+import binascii
+import contextlib
+import errno
+import os
+import select
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import serial
+from cobs import cobs
+
+from drivers.base import (
+    CounterUnwrapper,
+    Device,
+    DeviceError,
+    FsrReading,
+    Health,
+    Sample,
+    SampleSink,
+)
+
+VERSION = 1
+TYPE_SAMPLE, TYPE_STATUS, TYPE_REPLY, TYPE_COMMAND = 1, 2, 3, 4
+OP_START, OP_STOP, OP_SET_RATE, OP_PING = 1, 2, 3, 4
+N_TAXELS = 20
+
+_HEAD = struct.Struct("<BBHI")  # version, type, seq, t_dev_us; 20 counts follow
+_COMMAND = struct.Struct("<BBHBI")
+_REPLY = struct.Struct("<BBHB")
+_U16 = np.dtype("<u2")
+_LENGTH = {TYPE_SAMPLE: 50, TYPE_STATUS: 50, TYPE_COMMAND: 11, TYPE_REPLY: 7}  # with CRC
+# COBS adds exactly one byte to a packet under 254 bytes: encoded sizes without the 0x00.
+_ENCODED_SIZES = (51, 12, 8)
+_MALFORMED, _CRC_BAD = 0, 1
+
+
+class SampleFrame(NamedTuple):
+    """A type-1 sample (or, with `status`, a type-2 status frame of the same layout)."""
+
+    seq: int
+    t_dev_us: int
+    counts: np.ndarray  # (20,) uint16, read-only view of the frame
+    status: bool = False
+
+
+class Command(NamedTuple):
+    """A host-to-board command (type 4)."""
+
+    seq: int
+    op: int
+    arg: int = 0
+
+
+class Reply(NamedTuple):
+    """The board's answer to a command (type 3); status 0 is ok."""
+
+    seq: int
+    status: int = 0
+
+
+Frame = SampleFrame | Command | Reply
+
+
+class FrameError(ValueError):
+    """A packet that is not a valid frame; `crc` tells a checksum failure from the rest."""
+
+    def __init__(self, message: str, crc: bool = False) -> None:
+        super().__init__(message)
+        self.crc = crc
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor)."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+def _frame(body: bytes) -> bytes:
+    return cobs.encode(body + crc16(body).to_bytes(2, "little")) + b"\x00"
+
+
+def encode_sample(seq: int, t_dev_us: int, counts: np.ndarray, status: bool = False) -> bytes:
+    """Wire bytes (COBS, 0x00-terminated) of a sample frame; counters wrap to their width."""
+    c = np.asarray(counts)
+    if c.shape != (N_TAXELS,):
+        raise ValueError(f"counts must have shape (20,), got {c.shape}")
+    kind = TYPE_STATUS if status else TYPE_SAMPLE
+    head = _HEAD.pack(VERSION, kind, seq & 0xFFFF, t_dev_us & 0xFFFFFFFF)
+    return _frame(head + c.astype(_U16).tobytes())
+
+
+def encode_command(seq: int, op: int, arg: int = 0) -> bytes:
+    """Wire bytes of a host-to-board command."""
+    return _frame(_COMMAND.pack(VERSION, TYPE_COMMAND, seq & 0xFFFF, op, arg & 0xFFFFFFFF))
+
+
+def encode_reply(seq: int, status: int = 0) -> bytes:
+    """Wire bytes of the board's reply to command `seq`."""
+    return _frame(_REPLY.pack(VERSION, TYPE_REPLY, seq & 0xFFFF, status))
+
+
+def _try_decode(packet: bytes) -> Frame | int:
+    """The frame in one COBS packet (no 0x00), or _MALFORMED / _CRC_BAD; never raises."""
+    try:
+        raw = cobs.decode(packet)
+    except cobs.DecodeError:
+        return _MALFORMED
+    n = len(raw)
+    if n not in (50, 11, 7):
+        return _MALFORMED
+    kind = raw[1]
+    if raw[0] != VERSION or _LENGTH.get(kind) != n:  # not frame-shaped: noise, not a CRC error
+        return _MALFORMED
+    if binascii.crc_hqx(raw[:-2], 0xFFFF) != raw[-2] | raw[-1] << 8:
+        return _CRC_BAD
+    if kind <= TYPE_STATUS:
+        _, _, seq, t_us = _HEAD.unpack_from(raw)
+        counts = np.frombuffer(raw, _U16, N_TAXELS, 8)
+        return SampleFrame(seq, t_us, counts, kind == TYPE_STATUS)
+    if kind == TYPE_COMMAND:
+        _, _, seq, op, arg = _COMMAND.unpack_from(raw)
+        return Command(seq, op, arg)
+    return Reply(raw[2] | raw[3] << 8, raw[4])
+
+
+def decode_frame(packet: bytes) -> Frame:
+    """Decode one packet (the bytes between two 0x00 delimiters); raises FrameError."""
+    out = _try_decode(bytes(packet))
+    if out == _CRC_BAD:
+        raise FrameError("CRC mismatch", crc=True)
+    if isinstance(out, int):
+        raise FrameError("not a valid COBS frame of a known type and length")
+    return out
+
+
+class FrameDecoder:
+    """Incremental decoder: feed any byte chunks, get the valid frames back; never raises.
+
+    Every non-empty packet ends as exactly one of: a frame, a CRC error, an oversize packet
+    or a malformed one. A packet that is longer than a frame but ends in a valid frame (line
+    noise or a half frame before it) still yields that frame. `garbage_bytes` counts every
+    non-delimiter byte that is not part of a decoded frame.
+    """
+
+    def __init__(self, max_packet: int = 256) -> None:
+        self.max_packet = max(max_packet, _ENCODED_SIZES[0])
+        self._buf = b""
+        self._oversized = False
+        self.bytes_fed = 0
+        self.frames = 0
+        self.crc_errors = 0
+        self.malformed = 0
+        self.oversize = 0
+        self.garbage_bytes = 0
+
+    @property
+    def pending(self) -> int:
+        """Bytes held waiting for their delimiter."""
+        return len(self._buf)
+
+    def feed(self, data: bytes) -> list[Frame]:
+        """Decode what `data` completes; keeps the unfinished tail for the next call."""
+        self.bytes_fed += len(data)
+        out: list[Frame] = []
+        if b"\x00" in data:
+            parts = (self._buf + data).split(b"\x00")
+            self._buf = parts.pop()
+            for p in parts:
+                if len(p) == 51 and not self._oversized:  # the usual case: one whole sample
+                    f = _try_decode(p)
+                    if not isinstance(f, int):
+                        self.frames += 1
+                        out.append(f)
+                        continue
+                if p:
+                    self._packet(p, out)
+                self._oversized = False
+        else:
+            self._buf += data
+        if len(self._buf) > self.max_packet:  # no delimiter for too long: keep a frame's worth
+            keep = _ENCODED_SIZES[0]
+            self.garbage_bytes += len(self._buf) - keep
+            self._buf = self._buf[-keep:]
+            self._oversized = True
+        return out
+
+    def flush(self) -> None:
+        """Discard an unfinished packet (e.g. the port went away); its bytes are garbage."""
+        self.garbage_bytes += len(self._buf)
+        if self._buf:
+            if self._oversized:
+                self.oversize += 1
+            else:
+                self.malformed += 1
+        self._buf = b""
+        self._oversized = False
+
+    def _packet(self, p: bytes, out: list[Frame]) -> None:
+        n = len(p)
+        result: Frame | int = _MALFORMED
+        if n in _ENCODED_SIZES:
+            result = _try_decode(p)
+        if isinstance(result, int):
+            for size in _ENCODED_SIZES:  # a valid frame at the end of a longer packet
+                if size < n:
+                    tail = _try_decode(p[-size:])
+                    if not isinstance(tail, int):
+                        self.garbage_bytes += n - size
+                        n, result = size, tail
+                        break
+        if not isinstance(result, int):
+            self.frames += 1
+            out.append(result)
+            return
+        self.garbage_bytes += n
+        if self._oversized or n > self.max_packet:
+            self.oversize += 1
+        elif result == _CRC_BAD:
+            self.crc_errors += 1
+        else:
+            self.malformed += 1
+
+
+def seq_wraps(step: int, dt_us: int, rate_hz: float, bits: int = 16) -> int:
+    """Whole counter wraps missed by a seq step of `step` over a device-time gap of `dt_us`.
+
+    Seq alone cannot tell a gap of n from n + 65536 samples; the device clock (u32 us, 71
+    minutes) can, given the sample rate.
+    """
+    if rate_hz <= 0 or dt_us <= 0:
+        return 0
+    expected = dt_us * 1e-6 * rate_hz
+    return max(0, round((expected - step) / (1 << bits)))
+
+
+@dataclass
+class FsrConfig:
+    """Where the FSR board is and how to run it."""
+
+    port: str  # pyserial URL or device path: "/dev/ttyACM0", "loop://", a pty path
+    baudrate: int = 2_000_000  # USB CDC ignores it; a real UART needs the board's value
+    rate_hz: int = 1000  # sent as a set-rate command after start
+    reconnect_interval_s: float = 0.2
+    stream: str = "fsr"
+    read_timeout_s: float = 0.1  # bounds how long a blocking read holds the reader thread
+    # Pause after each read so bursts pile up: 0.002 s cuts CPU by about a quarter at 1 kHz
+    # and delays arrival stamps by up to that much. 0 reads each USB burst as it lands.
+    min_read_interval_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.port:
+            raise DeviceError("fsr", "port", "no serial port given", "set port, e.g. /dev/ttyACM0")
+        for name in ("baudrate", "rate_hz", "reconnect_interval_s", "read_timeout_s"):
+            if not getattr(self, name) > 0:
+                value = getattr(self, name)
+                raise DeviceError("fsr", f"{name}={value}", "must be positive", "fix the value")
+        if self.min_read_interval_s < 0:
+            raise DeviceError("fsr", "min_read_interval_s", "must not be negative", "use 0 or more")
+
+
+def _connect(config: FsrConfig) -> serial.SerialBase:
+    return serial.serial_for_url(
+        config.port, baudrate=config.baudrate, timeout=config.read_timeout_s, write_timeout=0.5
+    )
+
+
+def open_port(config: FsrConfig) -> serial.SerialBase:
+    """Open the configured port; user mistakes become a one-line DeviceError."""
+    try:
+        return _connect(config)
+    except ValueError as e:
+        if "baud" in str(e).lower():
+            fix = "use the board's baud rate (2000000 for the USB board)"
+            raise DeviceError(config.stream, f"baudrate={config.baudrate}", str(e), fix) from None
+        fix = "give a device path or pyserial URL"
+        raise DeviceError(config.stream, f"port={config.port}", str(e), fix) from None
+    except (serial.SerialException, OSError) as e:
+        raise port_error(config, e) from None
+
+
+def port_error(config: FsrConfig, e: OSError) -> DeviceError:
+    """The DeviceError for a failed open, chosen by errno."""
+    device, setting, port = config.stream, f"port={config.port}", config.port
+    if e.errno in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
+        return DeviceError(
+            device,
+            setting,
+            f"no such port {port}",
+            "check the cable; list ports with `python -m serial.tools.list_ports`",
+        )
+    if e.errno in (errno.EACCES, errno.EPERM):
+        return DeviceError(
+            device,
+            setting,
+            f"permission denied on {port}",
+            "add the user to the dialout group (then log in again) or add a udev rule",
+        )
+    if e.errno == errno.EBUSY:
+        return DeviceError(device, setting, f"{port} is busy", "close the program using it")
+    if "configure" in str(e):  # termios refused: not a serial port, or the baud rate
+        return DeviceError(
+            device,
+            f"{setting}, baudrate={config.baudrate}",
+            f"{port} refused the serial settings ({e})",
+            "check that it is the board's serial port and its baud rate (2000000)",
+        )
+    return DeviceError(device, setting, f"cannot open {port}: {e}", "check the port setting")
+
+
+class FsrDriver(Device):
+    """Reads FSR frames from a serial port on its own thread and hands out samples."""
+
+    def __init__(self, config: FsrConfig) -> None:
+        super().__init__(config.stream)
+        self.config = config
+        self._ser: serial.SerialBase | None = None
+        self._port_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._decoder = FrameDecoder()
+        self._cmd_seq = 0
+        self._seq = CounterUnwrapper(16)
+        self._t_us = CounterUnwrapper(32)
+        self._seq_base = 0  # added after counter wraps missed in a long gap or a restart
+        self._t_base = 0
+        self._last: tuple[int, int, int] | None = None  # (seq, t_us, arrival_ns) delivered
+        self._anchor: tuple[int, int] | None = None  # (seq, t_us) where rate is measured from
+        self._backwards = 0  # consecutive frames that went back in time
+        self._lost_ns = 0
+        self._replies = 0
+        self._other = 0
+
+    def start(self, sink: SampleSink) -> None:
+        """Open the port, send start and set-rate, and begin delivering samples to `sink`."""
+        if self._thread is not None:
+            raise RuntimeError("FsrDriver already started")
+        ser = open_port(self.config)
+        self._stop.clear()
+        self._ser = ser
+        self._send_setup()
+        self._note(state="running", message="")
+        self._thread = threading.Thread(target=self._run, args=(sink,), name="fsr", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the reader thread and close the port; safe to call twice."""
+        self._stop.set()
+        with self._port_lock:
+            if self._ser is not None:
+                with contextlib.suppress(Exception):  # only wakes a blocking pyserial read
+                    self._ser.cancel_read()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self._close_port()
+        self._note(state="stopped")
+
+    def send(self, op: int, arg: int = 0) -> bool:
+        """Send one command to the board (no reply is awaited); False if it could not go."""
+        with self._port_lock:
+            ser = self._ser
+            if ser is None:
+                return False
+            self._cmd_seq = (self._cmd_seq + 1) & 0xFFFF
+            try:
+                ser.write(encode_command(self._cmd_seq, op, arg))
+            except (serial.SerialException, OSError, TypeError) as e:
+                self._note(message=f"command {op} not sent: {e}")
+                return False
+        return True
+
+    def _send_setup(self) -> None:
+        self.send(OP_START)
+        self.send(OP_SET_RATE, int(self.config.rate_hz))
+
+    def _close_port(self) -> None:
+        with self._port_lock:
+            ser, self._ser = self._ser, None
+        if ser is not None:
+            with contextlib.suppress(Exception):  # the device may already be gone
+                ser.close()
+
+    def _run(self, sink: SampleSink) -> None:
+        self._register_thread()
+        try:
+            while not self._stop.is_set():
+                ser = self._ser
+                if ser is None:
+                    self._reopen()
+                    continue
+                try:
+                    data = self._read(ser)
+                except (serial.SerialException, OSError, TypeError, AttributeError) as e:
+                    if not self._stop.is_set():
+                        self._lost(e)
+                    continue
+                if data:
+                    self._consume(data, time.monotonic_ns(), sink)
+                    if self.config.min_read_interval_s > 0:
+                        self._stop.wait(self.config.min_read_interval_s)
+        finally:
+            self._unregister_thread()
+
+    def _read(self, ser: serial.SerialBase) -> bytes:
+        """What the port holds now, waiting up to the read timeout for the first byte."""
+        if type(ser) is serial.Serial:  # an OS port: select + os.read costs a third of pyserial
+            fd = ser.fd
+            if not select.select([fd], [], [], self.config.read_timeout_s)[0]:
+                return b""
+            try:
+                data = os.read(fd, 65536)
+            except BlockingIOError:
+                return b""
+            if not data:  # readable but empty: the device is gone
+                raise serial.SerialException("device disconnected")
+            return data
+        n = ser.in_waiting  # URL ports (loop://, socket://...): pyserial's own calls
+        if n:
+            return ser.read(n)
+        data = ser.read(1)
+        n = ser.in_waiting if data else 0
+        return data + ser.read(n) if n else data
+
+    def _lost(self, err: Exception) -> None:
+        self._close_port()
+        self._decoder.flush()
+        self._lost_ns = time.monotonic_ns()
+        every = self.config.reconnect_interval_s
+        msg = f"port {self.config.port} lost ({err}); retrying every {every} s"
+        self._note(state="reconnecting", message=msg)
+
+    def _reopen(self) -> None:
+        try:
+            ser = _connect(self.config)
+        except (serial.SerialException, OSError, ValueError):
+            self._stop.wait(self.config.reconnect_interval_s)
+            return
+        with self._port_lock:
+            self._ser = ser
+        self._send_setup()
+        gap_s = (time.monotonic_ns() - self._lost_ns) / 1e9
+        with self._lock:
+            h = self._health
+            h.reconnects += 1
+            h.state, h.message = "running", ""
+            h.extra["last_gap_s"] = gap_s
+            h.extra["disconnected_s_total"] = h.extra.get("disconnected_s_total", 0.0) + gap_s
+
+    def _consume(self, data: bytes, arrival_ns: int, sink: SampleSink) -> None:
+        received = dropped = replies = other = 0
+        for f in self._decoder.feed(data):
+            if type(f) is SampleFrame and not f.status:
+                gap = self._deliver(f, arrival_ns, sink)
+                if gap >= 0:
+                    received += 1
+                    dropped += gap
+            elif type(f) is Reply:
+                replies += 1
+            else:
+                other += 1
+        with self._lock:
+            h = self._health
+            if received:
+                h.received += received
+                h.dropped += dropped
+                h.last_seen_ns = arrival_ns
+            if replies or other:
+                self._replies += replies
+                self._other += other
+
+    def health(self) -> Health:
+        """A snapshot of the health counters, with the decoder's counts."""
+        h = super().health()
+        d = self._decoder
+        h.crc_errors = d.crc_errors
+        h.extra.update(
+            bytes_read=d.bytes_fed,
+            frames_decoded=d.frames,
+            garbage_bytes=d.garbage_bytes,
+            malformed=d.malformed,
+            oversize=d.oversize,
+            replies=self._replies,
+            other_frames=self._other,  # status frames, stray commands
+        )
+        return h
+
+    def _deliver(self, f: SampleFrame, arrival_ns: int, sink: SampleSink) -> int:
+        """Unwrap and hand out one sample; returns the seq gap before it, -1 if not delivered."""
+        seq = self._seq.update(f.seq) + self._seq_base
+        t_us = self._t_us.update(f.t_dev_us) + self._t_base
+        last = self._last
+        if last is not None:
+            if seq <= last[0] or t_us < last[1]:  # a duplicate, or the board restarted
+                self._backwards += 1
+                if self._backwards < 3:
+                    return -1
+                self._rebase(f, arrival_ns)
+                seq = self._seq.update(f.seq) + self._seq_base
+                t_us = self._t_us.update(f.t_dev_us) + self._t_base
+            elif t_us - last[1] > 10_000_000 and self._anchor is not None:
+                # long gap: seq may have wrapped unseen; the device clock says how often
+                a_seq, a_t = self._anchor
+                rate = (last[0] - a_seq) * 1e6 / max(last[1] - a_t, 1)
+                k = seq_wraps(seq - last[0], t_us - last[1], rate)
+                self._seq_base += k << 16
+                seq += k << 16
+        self._backwards = 0
+        if self._anchor is None:
+            self._anchor = (seq, t_us)
+        gap = 0 if last is None else seq - last[0] - 1
+        self._last = (seq, t_us, arrival_ns)
+        try:
+            sink(Sample(self.stream, seq, t_us * 1000, arrival_ns, FsrReading(f.counts)))
+        except Exception as e:  # a failing consumer must not stop the reader
+            self._note(message=f"sink raised {type(e).__name__}: {e}")
+        return gap
+
+    def _rebase(self, f: SampleFrame, arrival_ns: int) -> None:
+        """The board restarted: continue seq and device time from where they were."""
+        last_seq, last_t, last_arrival = self._last  # type: ignore[misc]
+        self._seq.reset()
+        self._t_us.reset()
+        self._seq_base = last_seq + 1 - f.seq
+        self._t_base = last_t + max(1, (arrival_ns - last_arrival) // 1000) - f.t_dev_us
+        self._anchor = None
+        self._last = (last_seq, last_t, arrival_ns)
+        with self._lock:
+            self._health.extra["device_restarts"] = self._health.extra.get("device_restarts", 0) + 1
