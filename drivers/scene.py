@@ -13,7 +13,9 @@ tracking system's own frame `lighthouse`.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -79,6 +81,9 @@ _Q_FIST = np.concatenate(
 _CONTACT_AT = np.array([0.42, 0.38, 0.36, 0.40, 0.55])
 _FULL_GRIP_N = np.array([7.0, 5.0, 5.5, 4.0, 2.0])  # contact force at full closure, N
 _LOAD_GRIP_N = 1.5  # extra grip while the cup is carried (its weight)
+# FSR region centres on the fingertip pad (u across, v along), in region units:
+# 0 distal-radial, 1 distal-ulnar, 2 proximal-radial, 3 proximal-ulnar.
+_REGION_GRID = np.array([[-0.5, 0.5], [0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
 
 # Wrist orientation for a side grasp: fingers along world +x, palm facing world +y, so the
 # thumb is on top. Columns are the wrist axes in world.
@@ -110,14 +115,18 @@ WRIST_T_CAMERA[:3, :3] = np.array(  # columns: optical x, y (down), z (forward) 
 WRIST_T_CAMERA[:3, 3] = [0.02, 0.0, -0.04]
 
 
-def _smoothstep(s: np.ndarray | float) -> np.ndarray | float:
-    s = np.clip(s, 0.0, 1.0)
+def _smoothstep(s: float) -> float:
+    s = 0.0 if s < 0.0 else 1.0 if s > 1.0 else s
     return s * s * (3.0 - 2.0 * s)
 
 
-def _keyframes(p: float, times: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Value at phase `p`, blending keyframe values with a smoothstep between neighbours."""
-    i = int(np.clip(np.searchsorted(times, p, side="right") - 1, 0, len(times) - 2))
+def _keyframes(p: float, times: list[float], values: Any) -> Any:
+    """Value at phase `p`, blending keyframe values with a smoothstep between neighbours.
+
+    Scalar Python arithmetic on purpose: the emulators call this thousands of times a
+    second, and numpy's per-call overhead on scalars costs more than the work.
+    """
+    i = min(max(bisect.bisect_right(times, p) - 1, 0), len(times) - 2)
     s = _smoothstep((p - times[i]) / (times[i + 1] - times[i]))
     return values[i] + (values[i + 1] - values[i]) * s
 
@@ -171,14 +180,12 @@ class Scene:
         lift = g + np.array([0.0, 0.0, 0.10])
         # keyframes: reach, pre-grasp, grasp, (close), lift, carry, pour, back, return, place,
         # (open), home
-        self._p_times = np.array(
-            [0.0, 0.10, 0.16, 0.26, 0.36, 0.46, 0.60, 0.68, 0.78, 0.84, 0.90, 1.0]
-        )
+        self._p_times = [0.0, 0.10, 0.16, 0.26, 0.36, 0.46, 0.60, 0.68, 0.78, 0.84, 0.90, 1.0]
         self._p_values = np.array([home, pre, g, g, lift, t, t, t, lift, g, g, home])
-        self._c_times = np.array([0.0, 0.17, 0.25, 0.84, 0.90, 1.0])
-        self._c_values = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
-        self._a_times = np.array([0.0, 0.47, 0.58, 0.67, 1.0])
-        self._a_values = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+        self._c_times = [0.0, 0.17, 0.25, 0.84, 0.90, 1.0]
+        self._c_values = [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+        self._a_times = [0.0, 0.47, 0.58, 0.67, 1.0]
+        self._a_values = [0.0, 0.0, 1.0, 0.0, 0.0]
         grasp = np.eye(4)
         grasp[:3, :3] = _R_GRASP
         grasp[:3, 3] = g
@@ -196,8 +203,10 @@ class Scene:
 
     def carrying(self, t: float) -> bool:
         """Whether the cup is off the table (held and lifted)."""
-        p = self.phase(t)
-        return 0.26 < p < 0.84 and self.closure(t) > 0.9
+        return self._carrying(self.phase(t))
+
+    def _carrying(self, p: float) -> bool:
+        return 0.26 < p < 0.84 and _keyframes(p, self._c_times, self._c_values) > 0.9
 
     def cup_pose(self, t: float) -> np.ndarray:
         """4x4 pose of the cup (base centre, z along its axis) in world.
@@ -214,7 +223,7 @@ class Scene:
         """4x4 pose of the wrist in world (the reference tracker frame)."""
         p = self.phase(t)
         pos = _keyframes(p, self._p_times, self._p_values)
-        pour = float(_keyframes(p, self._a_times, self._a_values)) * self.pour_angle
+        pour = _keyframes(p, self._a_times, self._a_values) * self.pour_angle
         tw = 2 * np.pi * self._tremor_f * t + self._tremor_ph
         pos = pos + 0.0015 * np.sin(tw[0]).sum() / 3 * np.array([1.0, 0.6, 0.4])
         tilt = 0.01 * np.sin(tw[1])
@@ -237,16 +246,15 @@ class Scene:
 
     def contact_force(self, t: float) -> np.ndarray:
         """Normal force (N) on each of the 4 FSR regions of each fingertip, shape (5, 4)."""
-        c = self.closure(t)
-        squeeze = np.clip(c - self._contact_at, 0.0, None) / (1.0 - self._contact_at)
+        p = self.phase(t)
+        c = _keyframes(p, self._c_times, self._c_values)
+        squeeze = np.maximum(c - self._contact_at, 0.0) / (1.0 - self._contact_at)
         total = self._grip * squeeze**1.5
-        if self.carrying(t):
+        if self._carrying(p):
             total = total + _LOAD_GRIP_N * (squeeze > 0)
-        # Regions: 0 distal-radial, 1 distal-ulnar, 2 proximal-radial, 3 proximal-ulnar.
-        grid = np.array([[-0.5, 0.5], [0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
-        pour = float(_keyframes(self.phase(t), self._a_times, self._a_values))
+        pour = _keyframes(p, self._a_times, self._a_values)
         centroid = self._centroid + np.array([0.0, 0.25 * pour])  # the cup's weight rolls it
-        d2 = ((grid[None, :, :] - centroid[:, None, :]) ** 2).sum(-1)
+        d2 = ((_REGION_GRID[None, :, :] - centroid[:, None, :]) ** 2).sum(-1)
         w = np.exp(-d2 / 0.5)
         w = w / w.sum(1, keepdims=True)
         return total[:, None] * w
