@@ -502,6 +502,9 @@ class BulkSlcanBus(slcanBus):
 _slcan_lines = re.compile(r"[^\r\a]*[\r\a]").findall
 
 
+_SYNC_CATCH_UP = 25  # periods of SYNC a starved sender may still send late (50 ms at 500 Hz)
+
+
 class ExoDriver(Device):
     """Reads the 22 exoskeleton joints over CAN, one sample per SYNC period."""
 
@@ -611,7 +614,10 @@ class ExoDriver(Device):
                 seq += 1
                 due += period
                 now = monotonic_ns()
-                if now - due > period:  # starved: restart the schedule rather than burst
+                # A short starvation (a busy host) is caught up with back-to-back SYNCs so
+                # that the rate holds; a long one restarts the schedule rather than flooding
+                # the bus, and is counted.
+                if now - due > _SYNC_CATCH_UP * period:
                     self._count("sync_late")
                     due = now
                 elif due > now:
