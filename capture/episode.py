@@ -116,9 +116,12 @@ class EpisodeWriter:
     def add_attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> None:
         """A file stored inside the episode (the hand model, the rig file)."""
         self._mcap.add_attachment(
-            create_time=log_time_ns, log_time=log_time_ns, name=name, data=data,
+            create_time=log_time_ns,
+            log_time=log_time_ns,
+            name=name,
+            data=data,
             media_type=media_type,
-        )  # fmt: skip
+        )
         self._sync()
 
     def maybe_flush(self) -> None:
@@ -228,24 +231,32 @@ def repair_episode(path: Path, backup: bool = True) -> RepairReport:
                 elif isinstance(record, Message):
                     for ch in pending:
                         channel_ids[ch.id] = out.register_channel(
-                            ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0),
+                            ch.topic,
+                            ch.message_encoding,
+                            schema_ids.get(ch.schema_id, 0),
                             dict(ch.metadata),
-                        )  # fmt: skip
+                        )
                         counts["channels"] += 1
                     pending.clear()
                     out.add_message(
-                        channel_ids[record.channel_id], record.log_time, record.data,
-                        record.publish_time, record.sequence,
-                    )  # fmt: skip
+                        channel_ids[record.channel_id],
+                        record.log_time,
+                        record.data,
+                        record.publish_time,
+                        record.sequence,
+                    )
                     counts["messages"] += 1
                 elif isinstance(record, Metadata):
                     out.add_metadata(record.name, dict(record.metadata))
                     counts["metadata"] += 1
                 elif isinstance(record, Attachment):
                     out.add_attachment(
-                        record.create_time, record.log_time, record.name, record.media_type,
+                        record.create_time,
+                        record.log_time,
+                        record.name,
+                        record.media_type,
                         record.data,
-                    )  # fmt: skip
+                    )
                     counts["attachments"] += 1
                 good_bytes = src.tell()
         except (McapError, EOFError, ValueError, KeyError, OSError):
@@ -255,8 +266,9 @@ def repair_episode(path: Path, backup: bool = True) -> RepairReport:
                 ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
             )
             counts["channels"] += 1
-        out.add_metadata("uvta.repair", {"repaired_at_ns": str(time.time_ns()),
-                                         "original_bytes": str(size)})  # fmt: skip
+        out.add_metadata(
+            "uvta.repair", {"repaired_at_ns": str(time.time_ns()), "original_bytes": str(size)}
+        )
         out.finish()
         dst.flush()
         os.fsync(dst.fileno())

@@ -167,8 +167,10 @@ def load_rig(path: Path) -> Rig:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise RigFileError(f"{path}: rig file not found; pass --rig with an existing file, "
-                           "or --sim to record from the simulated rig") from None  # fmt: skip
+        raise RigFileError(
+            f"{path}: rig file not found; pass --rig with an existing file, "
+            "or --sim to record from the simulated rig"
+        ) from None
     except (OSError, UnicodeDecodeError) as e:
         raise RigFileError(f"{path}: cannot read the rig file ({e})") from None
     return parse_rig(text, str(path))

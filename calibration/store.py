@@ -1,0 +1,139 @@
+"""The rig calibration file: one versioned JSON document per rig.
+
+It holds the transforms capture needs to turn tracker poses into wrist poses and to place the
+camera (`wrist_T_tracker`, `wrist_T_camera`, 4x4, metres), and whatever else the calibration
+tools produced (camera intrinsics, exo zero offsets, FSR rest levels), each with where it came
+from. Capture embeds the whole document in every episode's metadata.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+
+
+class CalibrationError(ValueError):
+    """A calibration file problem, one line: which file, what is wrong, what to do."""
+
+
+def _software_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("uvta")
+    except Exception:  # not installed: running from a checkout
+        return "0+unknown"
+
+
+def _rigid(name: str, value: Any, source: str) -> np.ndarray:
+    m = np.asarray(value, dtype=float)
+    if m.shape != (4, 4):
+        raise CalibrationError(f"{source}: {name} must be a 4x4 matrix, got shape {m.shape}")
+    r = m[:3, :3]
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0):
+        raise CalibrationError(f"{source}: {name} is not a rigid transform (rotation part)")
+    if not np.allclose(m[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"{source}: {name} last row must be 0 0 0 1")
+    return m
+
+
+@dataclass
+class RigCalibration:
+    """Everything calibrated about one rig."""
+
+    wrist_T_tracker: np.ndarray  # wrist tracker pose in the wrist frame
+    wrist_T_camera: np.ndarray  # camera optical frame in the wrist frame
+    rig_name: str = "rig"
+    created: str = ""  # ISO date-time of the newest result
+    software_version: str = field(default_factory=_software_version)
+    sections: dict[str, Any] = field(default_factory=dict)  # intrinsics, exo, fsr results
+    inputs: dict[str, str] = field(default_factory=dict)  # what each result was computed from
+
+    @property
+    def calibration_id(self) -> str:
+        """Content hash, so an episode names exactly the calibration it was recorded with."""
+        return hashlib.sha256(self.to_json(with_id=False).encode()).hexdigest()[:16]
+
+    def to_dict(self, with_id: bool = True) -> dict[str, Any]:
+        """The JSON document as a dict."""
+        doc = {
+            "format_version": FORMAT_VERSION,
+            "rig_name": self.rig_name,
+            "created": self.created,
+            "software_version": self.software_version,
+            "wrist_T_tracker": self.wrist_T_tracker.tolist(),
+            "wrist_T_camera": self.wrist_T_camera.tolist(),
+            "sections": self.sections,
+            "inputs": self.inputs,
+        }
+        if with_id:
+            doc["calibration_id"] = self.calibration_id
+        return doc
+
+    def to_json(self, with_id: bool = True) -> str:
+        """Canonical JSON text (sorted keys)."""
+        return json.dumps(self.to_dict(with_id), sort_keys=True, indent=1)
+
+    def save(self, path: Path) -> None:
+        """Write the file (stamping `created` if empty)."""
+        if not self.created:
+            self.created = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        Path(path).write_text(self.to_json() + "\n", encoding="utf-8")
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any], source: str = "<calibration>") -> RigCalibration:
+        """Validate and build from a parsed document."""
+        version = doc.get("format_version")
+        if version != FORMAT_VERSION:
+            raise CalibrationError(
+                f"{source}: format_version {version!r} is not {FORMAT_VERSION}; "
+                "re-run uvta-calibrate with this version"
+            )
+        for key in ("wrist_T_tracker", "wrist_T_camera"):
+            if key not in doc:
+                raise CalibrationError(f"{source}: missing {key}; run uvta-calibrate extrinsics")
+        return cls(
+            wrist_T_tracker=_rigid("wrist_T_tracker", doc["wrist_T_tracker"], source),
+            wrist_T_camera=_rigid("wrist_T_camera", doc["wrist_T_camera"], source),
+            rig_name=str(doc.get("rig_name", "rig")),
+            created=str(doc.get("created", "")),
+            software_version=str(doc.get("software_version", "")),
+            sections=dict(doc.get("sections", {})),
+            inputs={str(k): str(v) for k, v in dict(doc.get("inputs", {})).items()},
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> RigCalibration:
+        """Read a calibration file; one-line CalibrationError when it is missing or bad."""
+        try:
+            doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CalibrationError(
+                f"{path}: calibration file not found; run uvta-calibrate or pass another file"
+            ) from None
+        except (OSError, ValueError) as e:
+            raise CalibrationError(f"{path}: cannot read the calibration ({e})") from None
+        if not isinstance(doc, dict):
+            raise CalibrationError(f"{path}: not a calibration document (expected an object)")
+        return cls.from_dict(doc, str(path))
+
+
+def simulated_calibration() -> RigCalibration:
+    """The simulated rig's ground truth, as a calibration would find it."""
+    from drivers.scene import WRIST_T_CAMERA, WRIST_T_TRACKER
+
+    return RigCalibration(
+        wrist_T_tracker=WRIST_T_TRACKER.copy(),
+        wrist_T_camera=WRIST_T_CAMERA.copy(),
+        rig_name="simulated",
+        created="2026-01-01T00:00:00+00:00",
+        inputs={"extrinsics": "simulated rig ground truth"},
+    )

@@ -1,0 +1,254 @@
+"""`uvta-capture`: record demonstration episodes from the rig (or the simulated rig)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import logging
+import os
+import queue
+import re
+import secrets
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from calibration.store import CalibrationError, RigCalibration
+from capture.episode import find_unfinished, repair_episode
+from capture.recorder import EpisodeSummary, Recorder
+from capture.rig import RigFileError, load_rig
+from capture.setup import RigSession, open_rig, software_version
+from capture.status import StatusLine, print_summary
+from drivers.base import DeviceError
+
+_TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
+class UsageError(Exception):
+    """A problem with the command line or its inputs; printed as one line."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of uvta-capture."""
+    p = argparse.ArgumentParser(
+        prog="uvta-capture",
+        description="Record human demonstrations from the glove rig into MCAP episodes "
+        "(one file per episode, <out>/<task>/<YYYYmmdd>/<episode-id>.mcap).",
+        epilog="Interactive keys: Enter starts/stops an episode, d + Enter discards the last "
+        "episode, q + Enter quits. With --episodes the run is unattended.",
+    )
+    p.add_argument("--task", required=True, help="task name, e.g. liquid_transfer")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true", help="record from the simulated rig")
+    src.add_argument("--rig", type=Path, help="rig TOML file (see README 'Rig file')")
+    p.add_argument("--out", type=Path, default=Path("archive"), help="archive root (./archive)")
+    p.add_argument("--episodes", type=int, help="record N episodes unattended, then quit")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds per episode (20)")
+    p.add_argument("--operator", default=os.environ.get("USER", "unknown"), help="who records")
+    p.add_argument("--glove", default="unspecified", help="glove colour/id worn")
+    p.add_argument("--calibration", type=Path, help="rig calibration file (uvta-calibrate)")
+    p.add_argument(
+        "--require-calibration",
+        action="store_true",
+        help="refuse to record without a calibration file",
+    )
+    p.add_argument("--seed", type=int, default=0, help="simulated demonstration seed (--sim)")
+    p.add_argument("--warmup", type=float, default=2.0, help="seconds to settle clocks (2)")
+    p.add_argument("--live", action="store_true", help="stream to a Rerun viewer")
+    p.add_argument("-v", "--verbose", action="store_true", help="log driver details")
+    return p
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if not _TASK_RE.fullmatch(args.task):
+        raise UsageError(
+            f"--task {args.task!r}: use letters, digits, '_' and '-' (up to 64), "
+            "e.g. liquid_transfer"
+        )
+    if not args.sim and args.rig is None:
+        raise UsageError("say where to record from: --sim (simulated rig) or --rig FILE.toml")
+    if args.episodes is not None and args.episodes < 1:
+        raise UsageError(f"--episodes {args.episodes}: must be at least 1")
+    if args.duration <= 0:
+        raise UsageError(f"--duration {args.duration}: must be positive seconds")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        probe = args.out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(
+            f"--out {args.out}: cannot write there ({e.strerror}); choose a writable folder"
+        ) from None
+
+
+def _load_calibration(args: argparse.Namespace, session: RigSession) -> RigCalibration | None:
+    if args.calibration is not None:
+        return RigCalibration.load(args.calibration)
+    if session.calibration is not None:
+        return session.calibration
+    if args.require_calibration:
+        raise UsageError("no calibration: pass --calibration FILE (made by uvta-calibrate)")
+    return None
+
+
+def _repair_unfinished(root: Path) -> None:
+    for path in find_unfinished(root):
+        report = repair_episode(path)
+        print(
+            f"repaired unfinished episode {path} ({report.messages} messages kept, "
+            f"{report.lost_tail_bytes} bytes of torn tail dropped; original kept as "
+            f"{path.name}.unfinished)",
+            file=sys.stderr,
+        )
+
+
+@dataclass
+class _Control:
+    """What the operator (or a signal) asked for."""
+
+    keys: queue.SimpleQueue[str]
+    stop: threading.Event
+
+
+def _stdin_reader(ctl: _Control) -> None:
+    for line in sys.stdin:
+        ctl.keys.put(line.strip().lower())
+    ctl.keys.put("q")  # EOF: quit
+
+
+def _episode_path(args: argparse.Namespace, now: dt.datetime) -> tuple[str, Path]:
+    episode_id = f"{now:%Y%m%dT%H%M%S}_{secrets.token_hex(2)}"
+    return episode_id, args.out / args.task / f"{now:%Y%m%d}" / f"{episode_id}.mcap"
+
+
+def _record_one(
+    args: argparse.Namespace,
+    rec: Recorder,
+    session: RigSession,
+    calibration: RigCalibration | None,
+    until: float | None,
+    ctl: _Control,
+    status: StatusLine,
+) -> EpisodeSummary:
+    now = dt.datetime.now().astimezone()
+    episode_id, path = _episode_path(args, now)
+    metadata = session.metadata(
+        task=args.task,
+        episode_id=episode_id,
+        operator=args.operator,
+        glove=args.glove,
+        started=now.isoformat(timespec="milliseconds"),
+        calibration=calibration,
+    )
+    rec.start_episode(path, metadata, session.attachments())
+    print(f"recording {path}", file=sys.stderr)
+    while not ctl.stop.is_set():
+        if until is not None and time.monotonic() >= until:
+            break
+        try:
+            key = ctl.keys.get(timeout=0.2)
+        except queue.Empty:
+            status.update(rec)
+            continue
+        if key in ("", "q"):
+            if key == "q":
+                ctl.keys.put("q")  # quit after this episode is closed
+            break
+    status.clear()
+    return rec.stop_episode()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record episodes as the arguments say; returns the exit code."""
+    _check_args(args)
+    _repair_unfinished(args.out)
+    rig = None if args.sim else load_rig(args.rig)
+    session = open_rig(rig, sim_seed=args.seed if args.sim else None)
+    calibration = _load_calibration(args, session)
+    if calibration is None:
+        print(
+            "WARNING: no rig calibration (--calibration): episodes are marked uncalibrated; "
+            "run uvta-calibrate before recording data you will train on",
+            file=sys.stderr,
+        )
+    ctl = _Control(queue.SimpleQueue(), threading.Event())
+
+    def on_signal(signum: int, _frame: object) -> None:
+        ctl.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    rec = session.recorder(calibration)
+    status = StatusLine(sys.stderr)
+    summaries: list[EpisodeSummary] = []
+    try:
+        rec.start()
+        print(f"rig started: {session.describe()}", file=sys.stderr)
+        ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
+        if args.episodes is not None:
+            for _ in range(args.episodes):
+                if ctl.stop.is_set():
+                    break
+                until = time.monotonic() + args.duration
+                summaries.append(_record_one(args, rec, session, calibration, until, ctl, status))
+                print_summary(summaries[-1], sys.stdout)
+        else:
+            threading.Thread(target=_stdin_reader, args=(ctl,), daemon=True).start()
+            print("Enter: start/stop episode, d: discard last, q: quit", file=sys.stderr)
+            while not ctl.stop.is_set():
+                try:
+                    key = ctl.keys.get(timeout=0.2)
+                except queue.Empty:
+                    status.update(rec)
+                    continue
+                if key == "q":
+                    break
+                if key == "d":
+                    _discard(summaries)
+                elif key == "":
+                    summaries.append(
+                        _record_one(args, rec, session, calibration, None, ctl, status)
+                    )
+                    print_summary(summaries[-1], sys.stdout)
+    finally:
+        last = rec.close()
+        if last is not None:
+            summaries.append(last)
+            print_summary(last, sys.stdout)
+        session.close()
+    failed = [s for s in summaries if s.write_error]
+    return 1 if failed else 0
+
+
+def _discard(summaries: list[EpisodeSummary]) -> None:
+    if not summaries:
+        print("nothing to discard", file=sys.stderr)
+        return
+    s = summaries.pop()
+    target = s.path.with_name(s.path.name + ".discarded")
+    os.replace(s.path, target)
+    print(f"discarded {s.path} (kept as {target.name})", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of uvta-capture."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return run(args)
+    except (UsageError, RigFileError, CalibrationError, DeviceError) as e:
+        print(f"uvta-capture: {e}", file=sys.stderr)
+        return 2
+
+
+__all__ = ["build_parser", "main", "run", "software_version"]
+
+if __name__ == "__main__":
+    sys.exit(main())

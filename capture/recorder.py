@@ -1,0 +1,336 @@
+"""Drivers -> host clock -> episode file: the recorder's one writer thread.
+
+Drivers hand samples to `Recorder.sink` from their own threads; the sink only enqueues, so
+no driver ever waits on the disk. The writer thread stamps each sample with its estimated
+capture time, turns it into messages and writes them to the open episode. Between episodes
+samples are not written, but the clock estimators keep learning so that the first second of
+an episode is as well timed as the rest.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from capture.clock import CaptureClock, ClockConfig
+from capture.episode import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
+from capture.schema import DeviceHealth, Diagnostics, KeyValue, set_time
+from capture.topics import DIAGNOSTICS, MessageBuilder
+from drivers.base import Device, Health, Sample
+
+log = logging.getLogger(__name__)
+
+_DIAG_INTERVAL_NS = 1_000_000_000
+
+
+@dataclass
+class StreamStats:
+    """What one stream put into the current episode."""
+
+    samples: int = 0
+    first_ns: int | None = None  # capture times, epoch ns
+    last_ns: int | None = None
+
+
+@dataclass
+class EpisodeSummary:
+    """The per-episode table row, also stored as the file's `uvta.summary` metadata."""
+
+    path: Path
+    duration_s: float
+    streams: dict[str, StreamStats]
+    drops: dict[str, int]  # per device: samples the device sent that never arrived
+    problems: list[str]  # one line each: what went wrong and where
+    degraded: bool
+    file_bytes: int
+    write_error: str = ""
+
+    def as_metadata(self) -> dict[str, str]:
+        """Flat string map for the MCAP metadata record."""
+        out = {
+            "duration_s": f"{self.duration_s:.3f}",
+            "degraded": str(self.degraded).lower(),
+            "problems": " | ".join(self.problems),
+        }
+        for name, s in self.streams.items():
+            out[f"samples.{name}"] = str(s.samples)
+        for name, n in self.drops.items():
+            out[f"drops.{name}"] = str(n)
+        return out
+
+
+@dataclass
+class _Open:
+    writer: EpisodeWriter
+    start_ns: int
+    health_at_start: dict[str, Health]
+    streams: dict[str, StreamStats] = field(default_factory=lambda: defaultdict(StreamStats))
+    problems: list[str] = field(default_factory=list)
+    error: str = ""
+
+
+class Recorder:
+    """Runs the devices and writes what they deliver into episode files."""
+
+    def __init__(
+        self,
+        devices: list[Device],
+        builder: MessageBuilder,
+        latency_ns: dict[str, int] | None = None,
+        file_config: EpisodeFileConfig | None = None,
+        on_sample: Callable[[Sample, int], None] | None = None,
+    ) -> None:
+        self.devices = devices
+        self.builder = builder
+        self.file_config = file_config or EpisodeFileConfig()
+        self._latency = latency_ns or {}
+        self._clock_of = {d.stream: d.device_clock for d in devices}
+        self._clocks: dict[str, CaptureClock] = {}
+        self._queue: queue.SimpleQueue[Sample | None] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._episode: _Open | None = None
+        self._thread: threading.Thread | None = None
+        self._started: list[Device] = []
+        self._on_sample = on_sample  # e.g. the live view; must not block
+        # One offset maps the monotonic host clock to epoch time for the whole session.
+        self.epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        self.backlog_peak = 0
+        self.writer_cpu_s = 0.0
+
+    # -- life cycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the writer thread and every device; a device that cannot start stops all."""
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+        try:
+            for d in self.devices:
+                d.start(self.sink)
+                self._started.append(d)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> EpisodeSummary | None:
+        """Finish any open episode, stop the devices and the writer thread."""
+        summary = self.stop_episode() if self._episode else None
+        for d in reversed(self._started):
+            try:
+                d.stop()
+            except Exception as e:  # a device that fails to stop must not lose the others
+                log.warning("%s: stop failed: %s", d.stream, e)
+        self._started.clear()
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(timeout=10)
+            self._thread = None
+        return summary
+
+    def sink(self, sample: Sample) -> None:
+        """Called by drivers from their threads: enqueue only."""
+        self._queue.put(sample)
+
+    # -- episodes ---------------------------------------------------------------------------
+    def start_episode(
+        self,
+        path: Path,
+        metadata: dict[str, dict[str, str]],
+        attachments: list[tuple[str, bytes, str]] = (),
+    ) -> None:
+        """Open a new episode file; samples arriving from now on go into it."""
+        writer = EpisodeWriter(path, self.file_config)
+        now = self.now_ns()
+        for name, data in metadata.items():
+            writer.add_metadata(name, data)
+        for name, data, media_type in attachments:
+            writer.add_attachment(name, data, media_type, now)
+        health = {d.stream: d.health() for d in self.devices}
+        with self._lock:
+            self._episode = _Open(writer=writer, start_ns=now, health_at_start=health)
+
+    def stop_episode(self) -> EpisodeSummary:
+        """Close the open episode after everything already received is written."""
+        self.drain()
+        with self._lock:
+            ep, self._episode = self._episode, None
+        if ep is None:
+            raise RuntimeError("no episode is being recorded")
+        drops, problems = self._device_report(ep)
+        problems = ep.problems + problems
+        streams = dict(ep.streams)
+        summary = EpisodeSummary(
+            path=ep.writer.path,
+            duration_s=(self.now_ns() - ep.start_ns) / 1e9,
+            streams=streams,
+            drops=drops,
+            problems=problems,
+            degraded=bool(problems) or any(drops.values()) or bool(ep.error),
+            file_bytes=0,
+            write_error=ep.error,
+        )
+        try:
+            if not ep.error:
+                ep.writer.add_metadata("uvta.summary", summary.as_metadata())
+            ep.writer.close()
+        except EpisodeWriteError as e:
+            summary.write_error = summary.write_error or str(e)
+            summary.degraded = True
+            ep.writer.abandon()
+        with contextlib.suppress(OSError):
+            summary.file_bytes = ep.writer.path.stat().st_size
+        return summary
+
+    def drain(self, timeout_s: float = 10.0) -> None:
+        """Wait until the writer has handled everything enqueued so far."""
+        done = threading.Event()
+        self._queue.put(_Marker(done))  # type: ignore[arg-type]
+        if not done.wait(timeout_s):
+            log.warning("recorder backlog did not drain within %.0f s", timeout_s)
+
+    @property
+    def recording(self) -> bool:
+        """Whether an episode is open."""
+        return self._episode is not None
+
+    def now_ns(self) -> int:
+        """Epoch nanoseconds on the session's host clock."""
+        return time.monotonic_ns() + self.epoch_offset_ns
+
+    def clock_state(self, stream: str) -> Any:
+        """The estimator's state for a stream (None before its first sample)."""
+        c = self._clocks.get(stream)
+        return c.state() if c else None
+
+    # -- the writer thread --------------------------------------------------------------------
+    def capture_time_ns(self, sample: Sample) -> int:
+        """Estimated capture time (host monotonic ns) of one sample."""
+        base = sample.stream.split("/")[0] if sample.stream not in self._clock_of else None
+        kind = self._clock_of.get(sample.stream) or self._clock_of.get(base or "", "device")
+        latency = self._latency.get(sample.stream, self._latency.get(base or "", 0))
+        if sample.device_time_ns is None or kind == "none":
+            return sample.host_arrival_ns - latency
+        if kind == "host":
+            return sample.device_time_ns - latency
+        clock = self._clocks.get(sample.stream)
+        if clock is None:
+            clock = self._clocks[sample.stream] = CaptureClock(ClockConfig(latency_ns=latency))
+        return clock.update(sample.device_time_ns, sample.host_arrival_ns)
+
+    def _run(self) -> None:
+        t_cpu = time.thread_time()
+        next_diag = time.monotonic_ns() + _DIAG_INTERVAL_NS
+        prev_health: dict[str, Health] = {}
+        while True:
+            try:
+                item = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                item = _IDLE
+            if item is None:
+                break
+            if isinstance(item, _Marker):
+                item.done.set()
+            elif item is not _IDLE:
+                self._handle(item)
+                self.backlog_peak = max(self.backlog_peak, self._queue.qsize())
+            now = time.monotonic_ns()
+            ep = self._episode
+            if ep is not None and not ep.error:
+                try:
+                    if now >= next_diag:
+                        prev_health = self._write_diagnostics(ep, now, prev_health)
+                    ep.writer.maybe_flush()
+                except EpisodeWriteError as e:
+                    self._fail(ep, e)
+            if now >= next_diag:
+                next_diag = now + _DIAG_INTERVAL_NS
+            self.writer_cpu_s = time.thread_time() - t_cpu
+
+    def _handle(self, sample: Sample) -> None:
+        capture = self.capture_time_ns(sample) + self.epoch_offset_ns
+        if self._on_sample is not None:
+            self._on_sample(sample, capture)
+        ep = self._episode
+        if ep is None or ep.error:
+            for _ in self.builder.build(sample, capture):  # keep /tf state current
+                pass
+            return
+        arrival = sample.host_arrival_ns + self.epoch_offset_ns
+        try:
+            for out in self.builder.build(sample, capture):
+                ep.writer.write(out.topic, out.message, arrival, capture)
+        except EpisodeWriteError as e:
+            self._fail(ep, e)
+            return
+        st = ep.streams[sample.stream]
+        st.samples += 1
+        st.first_ns = capture if st.first_ns is None else st.first_ns
+        st.last_ns = capture
+
+    def _fail(self, ep: _Open, e: EpisodeWriteError) -> None:
+        ep.error = str(e)
+        ep.problems.append(f"file write failed, recording stopped: {e}")
+        log.error("%s", e)
+
+    def _write_diagnostics(
+        self, ep: _Open, now_mono: int, prev: dict[str, Health]
+    ) -> dict[str, Health]:
+        msg = Diagnostics()
+        set_time(msg.timestamp, now_mono + self.epoch_offset_ns)
+        current: dict[str, Health] = {}
+        for d in self.devices:
+            h = d.health()
+            current[d.stream] = h
+            before = prev.get(d.stream)
+            rate = (h.received - before.received) if before else 0.0
+            dh = DeviceHealth(
+                name=d.stream,
+                state=h.state,
+                message=h.message,
+                received=h.received,
+                dropped=h.dropped,
+                crc_errors=h.crc_errors,
+                reconnects=h.reconnects,
+                rate_hz=float(rate) * 1e9 / _DIAG_INTERVAL_NS,
+                cpu_fraction=(h.cpu_s - before.cpu_s) if before else 0.0,
+            )
+            cs = self.clock_state(d.stream)
+            if cs is not None:
+                dh.clock_offset_ns, dh.clock_skew_ppm = cs.offset_ns, cs.skew_ppm
+                dh.clock_resets = cs.resets
+            for k, v in sorted(h.extra.items()):
+                dh.extra.append(KeyValue(key=str(k), value=str(v)))
+            msg.devices.append(dh)
+        t = now_mono + self.epoch_offset_ns
+        ep.writer.write(DIAGNOSTICS, msg, t, t)
+        return current
+
+    def _device_report(self, ep: _Open) -> tuple[dict[str, int], list[str]]:
+        drops: dict[str, int] = {}
+        problems: list[str] = []
+        for d in self.devices:
+            h, h0 = d.health(), ep.health_at_start.get(d.stream, Health())
+            drops[d.stream] = h.dropped - h0.dropped
+            if drops[d.stream]:
+                problems.append(f"{d.stream}: {drops[d.stream]} samples lost")
+            if h.crc_errors > h0.crc_errors:
+                problems.append(f"{d.stream}: {h.crc_errors - h0.crc_errors} corrupt frames")
+            if h.reconnects > h0.reconnects:
+                problems.append(f"{d.stream}: reconnected {h.reconnects - h0.reconnects}x")
+            if h.state not in ("running",):
+                problems.append(f"{d.stream}: {h.state}: {h.message}".rstrip(": "))
+        return drops, problems
+
+
+@dataclass
+class _Marker:
+    done: threading.Event
+
+
+_IDLE = object()

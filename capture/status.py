@@ -1,0 +1,75 @@
+"""What the operator sees in the terminal: a live status line and a per-episode table."""
+
+from __future__ import annotations
+
+import time
+from typing import TextIO
+
+from capture.recorder import EpisodeSummary, Recorder
+
+
+class StatusLine:
+    """One line of per-device rate and drops, rewritten in place about once a second."""
+
+    def __init__(self, out: TextIO, interval_s: float = 1.0) -> None:
+        self.out = out
+        self.interval_s = interval_s
+        self._tty = hasattr(out, "isatty") and out.isatty()
+        self._last = 0.0
+        self._prev: dict[str, tuple[float, int]] = {}
+        self._shown = False
+
+    def update(self, rec: Recorder) -> None:
+        """Refresh the line when the interval has passed."""
+        now = time.monotonic()
+        if now - self._last < self.interval_s:
+            return
+        self._last = now
+        parts = []
+        for d in rec.devices:
+            h = d.health()
+            t0, n0 = self._prev.get(d.stream, (now, h.received))
+            rate = (h.received - n0) / (now - t0) if now > t0 else 0.0
+            self._prev[d.stream] = (now, h.received)
+            flag = "" if h.state == "running" else f" {h.state.upper()}"
+            parts.append(f"{d.stream} {rate:5.0f}/s drop {h.dropped}{flag}")
+        line = ("REC " if rec.recording else "idle ") + " | ".join(parts)
+        if self._tty:
+            self.out.write("\r\x1b[2K" + line)
+            self._shown = True
+        elif rec.recording and int(now) % 5 == 0:  # logs: a line every ~5 s
+            self.out.write(line + "\n")
+        self.out.flush()
+
+    def clear(self) -> None:
+        """End the in-place line before other output."""
+        if self._shown:
+            self.out.write("\r\x1b[2K")
+            self.out.flush()
+            self._shown = False
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000  # type: ignore[assignment]
+    return f"{n} B"
+
+
+def print_summary(s: EpisodeSummary, out: TextIO) -> None:
+    """The per-episode table: duration, samples and drops per stream, file size."""
+    flag = "DEGRADED" if s.degraded else "ok"
+    out.write(f"\nepisode {s.path}  {s.duration_s:.1f} s  {_size(s.file_bytes)}  {flag}\n")
+    out.write(f"  {'stream':<20}{'samples':>10}{'rate/s':>10}\n")
+    for name, st in sorted(s.streams.items()):
+        rate = st.samples / s.duration_s if s.duration_s > 0 else 0.0
+        out.write(f"  {name:<20}{st.samples:>10}{rate:>10.1f}\n")
+    out.write(f"  {'device':<20}{'lost':>10}\n")
+    for name, n in sorted(s.drops.items()):
+        out.write(f"  {name:<20}{n:>10}\n")
+    for p in s.problems:
+        out.write(f"  ! {p}\n")
+    if s.write_error:
+        out.write(f"  ! file: {s.write_error}\n")
+    out.flush()
