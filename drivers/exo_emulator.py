@@ -19,7 +19,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from drivers.exo import (
+from drivers.exo_codec import (
     N_JOINTS,
     NODES,
     SYNC_COUNTER_MAX,

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import can
 
-from drivers.exo import SYNC_ID, ExoCalibration
+from drivers.exo_codec import SYNC_ID, ExoCalibration
 from drivers.exo_emulator import EmulatorConfig, EmulatorLog, NodeSet, SyncClock
 
 _OK, _BELL = b"\r", b"\a"

@@ -15,12 +15,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.base import DeviceError, Sample
-from drivers.exo import (
+from drivers.exo import ExoConfig, ExoDriver
+from drivers.exo_assembly import Assembler
+from drivers.exo_codec import (
     N_JOINTS,
-    Assembler,
     ExoCalibration,
-    ExoConfig,
-    ExoDriver,
     decode_heartbeat,
     heartbeat_message,
     node_joints,

@@ -23,7 +23,8 @@ import numpy as np
 import serial
 
 from drivers.base import Sample, thread_cpu_seconds
-from drivers.exo import ExoConfig, ExoDriver, sync_message
+from drivers.exo import ExoConfig, ExoDriver
+from drivers.exo_codec import sync_message
 from drivers.exo_emulator import EmulatorConfig
 from drivers.fsr import FrameError, FsrConfig, FsrDriver, decode_frame
 from drivers.fsr_emulator import DELIVERED, FsrEmulator, FsrEmulatorConfig
