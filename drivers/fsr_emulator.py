@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.fsr import (
+from drivers.fsr_codec import (
     OP_PING,
     OP_SET_RATE,
     OP_START,

@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.base import DeviceError
-from drivers.fsr import (
+from drivers.fsr import FsrConfig, FsrDriver
+from drivers.fsr_codec import (
     OP_PING,
     OP_SET_RATE,
     OP_START,
@@ -23,8 +24,6 @@ from drivers.fsr import (
     Command,
     FrameDecoder,
     FrameError,
-    FsrConfig,
-    FsrDriver,
     Reply,
     SampleFrame,
     crc16,

@@ -26,7 +26,8 @@ from drivers.base import Sample, thread_cpu_seconds
 from drivers.exo import ExoConfig, ExoDriver
 from drivers.exo_codec import sync_message
 from drivers.exo_emulator import EmulatorConfig
-from drivers.fsr import FrameError, FsrConfig, FsrDriver, decode_frame
+from drivers.fsr import FsrConfig, FsrDriver
+from drivers.fsr_codec import FrameError, decode_frame
 from drivers.fsr_emulator import DELIVERED, FsrEmulator, FsrEmulatorConfig
 from drivers.slcan_emulator import SlcanEmulator
 
