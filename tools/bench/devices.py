@@ -139,28 +139,26 @@ def _naive_exo(channel: str, stop: threading.Event, out: dict[str, float]) -> No
         bus.shutdown()
 
 
+def _timed(target, channel: str, seconds: float) -> dict[str, float]:
+    """Run one naive reader thread for `seconds`; its CPU share and sample rate."""
+    stop, out = threading.Event(), {}
+    th = threading.Thread(target=target, args=(channel, stop, out))
+    t0 = time.monotonic()
+    th.start()
+    time.sleep(seconds)
+    stop.set()
+    th.join()
+    return {"cpu": out["cpu"] / (time.monotonic() - t0), "rate": out["n"] / seconds}
+
+
 def run_baseline(seconds: float, work: Path) -> dict[str, dict[str, float]]:
     """The naive readers on the same emulators, one after the other."""
     res: dict[str, dict[str, float]] = {}
     with FsrEmulator(FsrEmulatorConfig(rate_hz=1000), workdir=work / "fsr-base") as emu:
-        stop, out = threading.Event(), {}
-        th = threading.Thread(target=_naive_fsr, args=(emu.port, stop, out))
-        t0 = time.monotonic()
-        th.start()
-        time.sleep(seconds)
-        stop.set()
-        th.join()
-        res["fsr"] = {"cpu": out["cpu"] / (time.monotonic() - t0), "rate": out["n"] / seconds}
+        res["fsr"] = _timed(_naive_fsr, emu.port, seconds)
     (work / "exo-base").mkdir(exist_ok=True)
     with SlcanEmulator(work / "exo-base", EmulatorConfig()) as emu:
-        stop, out = threading.Event(), {}
-        th = threading.Thread(target=_naive_exo, args=(emu.channel, stop, out))
-        t0 = time.monotonic()
-        th.start()
-        time.sleep(seconds)
-        stop.set()
-        th.join()
-        res["exo"] = {"cpu": out["cpu"] / (time.monotonic() - t0), "rate": out["n"] / seconds}
+        res["exo"] = _timed(_naive_exo, emu.channel, seconds)
     return res
 
 
