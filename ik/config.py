@@ -1,0 +1,148 @@
+"""Retargeting weights and the soft joint couplings, read from a TOML file.
+
+Residual units: fingertip positions and thumb-to-finger vectors in millimetres, so a weight
+of 1 makes 1 mm cost 1; direction, coupling and temporal weights say how many millimetres
+of fingertip error one unit (of direction, or one radian) is worth.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from drivers.scene import JOINT_NAMES
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - 3.10 only
+    import tomli as tomllib
+
+DEFAULT_CONFIG = Path(__file__).with_name("retarget.toml")
+
+
+class RetargetConfigError(ValueError):
+    """A retargeting config problem: which file, which key, what to do."""
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Weights of the IK residual terms (see the module docstring for units)."""
+
+    position: float = 1.0
+    vector: float = 0.5  # thumb-to-finger vectors, always on
+    pinch: float = 4.0  # added to `vector` as a pinch closes
+    pinch_near: float = 0.015  # m: thumb-finger distance with the full pinch weight
+    pinch_far: float = 0.045  # m: distance from which the pinch weight is zero
+    direction: float = 2.0  # fingertip direction (z axis), when target poses are given
+    temporal: float = 0.3  # towards the previous solution, per rad
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """A soft linear coupling: weight * (sum of coef * joint - offset) is a residual."""
+
+    name: str
+    coefficients: dict[str, float]
+    offset: float = 0.0
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Stopping rules of the per-frame solve."""
+
+    max_iter: int = 25
+    tol: float = 1e-4  # projected gradient inf-norm (mm^2 per rad)
+    ftol_abs: float = 1e-6  # mm^2: a full step promising less than this ends the solve...
+    ftol_rel: float = 1e-3  # ...or less than this fraction of the objective
+    ftol_stall: float = 1e-4  # an accepted step gaining less than this fraction ends it
+    min_step: float = 1e-9  # rad: a step below this ends the solve
+    fallback: bool = True  # retry a failed solve with ipopt
+    qpsol: str = "daqp"  # QP of each step: "daqp" (compiled from CasADi's copy) or "qrqp"
+
+    def __post_init__(self) -> None:
+        if self.qpsol not in ("daqp", "qrqp"):
+            raise ValueError(f"qpsol must be 'daqp' or 'qrqp', got {self.qpsol!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Everything that shapes the IK problem besides the hand model."""
+
+    weights: Weights = field(default_factory=Weights)
+    couplings: tuple[Coupling, ...] = ()
+    solver: SolverSettings = field(default_factory=SolverSettings)
+
+
+def load_config(path: str | Path | None = None) -> RetargetConfig:
+    """Read a retargeting TOML file (default: the project's `retarget.toml`)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise RetargetConfigError(f"retarget config {path}: file not found") from None
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise RetargetConfigError(f"retarget config {path}: cannot read: {e}") from None
+    unknown = set(doc) - {"weights", "solver", "coupling"}
+    if unknown:
+        raise RetargetConfigError(
+            f"retarget config {path}: unknown section {sorted(unknown)[0]!r}; "
+            "expected [weights], [solver] and [[coupling]]"
+        )
+    weights = _section(Weights, doc.get("weights", {}), "weights", path)
+    solver = _section(SolverSettings, doc.get("solver", {}), "solver", path)
+    couplings = tuple(_coupling(c, k, path) for k, c in enumerate(doc.get("coupling", [])))
+    return RetargetConfig(weights, couplings, solver)
+
+
+_KINDS: dict[str, tuple[type, ...]] = {"float": (int, float), "int": (int,), "bool": (bool,),
+                                      "str": (str,)}  # fmt: skip
+
+
+def _section(cls: type, values: dict[str, Any], name: str, path: Path) -> Any:
+    known = {f.name: str(f.type) for f in fields(cls)}
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise RetargetConfigError(
+                f"retarget config {path}: [{name}] has unknown key {key!r}; "
+                f"expected one of {', '.join(known)}"
+            )
+        kind = known[key]
+        if not isinstance(value, _KINDS[kind]) or (kind != "bool" and isinstance(value, bool)):
+            raise RetargetConfigError(
+                f"retarget config {path}: [{name}] {key} must be a {kind}, got {value!r}"
+            )
+        out[key] = float(value) if kind == "float" else value
+    try:
+        return cls(**out)
+    except ValueError as e:
+        raise RetargetConfigError(f"retarget config {path}: [{name}] {e}") from None
+
+
+def _coupling(doc: dict[str, Any], k: int, path: Path) -> Coupling:
+    where = f"retarget config {path}: [[coupling]] #{k + 1}"
+    name = doc.get("name", f"coupling{k + 1}")
+    coefficients = doc.get("joints")
+    if not isinstance(coefficients, dict) or not coefficients:
+        raise RetargetConfigError(f"{where} ({name}) needs joints = {{ name = coefficient }}")
+    for joint, coef in coefficients.items():
+        if joint not in JOINT_NAMES:
+            raise RetargetConfigError(
+                f"{where} ({name}): unknown joint {joint!r}; use the reference joint names"
+            )
+        if not isinstance(coef, (int, float)) or isinstance(coef, bool):
+            raise RetargetConfigError(f"{where} ({name}): coefficient of {joint} must be a number")
+    extra = set(doc) - {"name", "joints", "offset", "weight"}
+    if extra:
+        raise RetargetConfigError(f"{where} ({name}): unknown key {sorted(extra)[0]!r}")
+    return Coupling(
+        name,
+        {j: float(c) for j, c in coefficients.items()},
+        float(doc.get("offset", 0.0)),
+        float(doc.get("weight", 1.0)),
+    )

@@ -1,0 +1,122 @@
+"""The retargeting problem as a CasADi least-squares residual r(q; p).
+
+Parameters p, packed by `pack_params`: the five target fingertip positions (m, palm frame),
+five target fingertip directions (unit, zero when unknown), the direction switch (0 or 1)
+and the reference joint vector for the temporal term (the previous solution). Terms, each a
+block of r (millimetre units, see `ik.config`):
+
+- fingertip positions;
+- thumb-to-finger vectors, weighted up as the target pinch closes, so that a human pinch
+  stays a pinch on a hand of another size;
+- fingertip directions (low weight, only with target poses);
+- soft linear couplings from the config;
+- a small pull towards the previous solution (it also fixes the redundant directions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ik.config import RetargetConfig
+from ik.hand import HandModel
+from ik.symbolic import fingertip_frames
+
+N_PARAMS = 15 + 15 + 1 + 22
+MM = 1000.0  # residuals in millimetres
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Symbolic pieces of the IK problem, built once per (model, config)."""
+
+    q: ca.SX  # (22,) decision variables
+    p: ca.SX  # (N_PARAMS,) parameters
+    residual: ca.SX  # (m,) stacked weighted residuals
+    blocks: dict[str, slice]  # which rows of `residual` belong to which term
+    diagnostics: ca.SX  # unweighted errors, laid out as `Diagnostics.split` reads them
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def objective(self) -> ca.SX:
+        """0.5 * |r|^2."""
+        return 0.5 * ca.sumsqr(self.residual)
+
+    def residual_function(self) -> ca.Function:
+        """Function (q, p) -> r."""
+        return ca.Function("ik_residual", [self.q, self.p], [self.residual], ["q", "p"], ["r"])
+
+
+def pack_params(
+    tips: np.ndarray, dirs: np.ndarray | None, q_ref: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Parameter vector for targets (5, 3), optional directions (5, 3) and q_ref (22,)."""
+    p = np.empty(N_PARAMS) if out is None else out
+    p[0:15] = np.asarray(tips, dtype=np.float64).reshape(15)
+    if dirs is None:
+        p[15:30] = 0.0
+        p[30] = 0.0
+    else:
+        p[15:30] = np.asarray(dirs, dtype=np.float64).reshape(15)
+        p[30] = 1.0
+    p[31:53] = q_ref
+    return p
+
+
+def build_problem(model: HandModel, config: RetargetConfig) -> Problem:
+    """Stack the weighted residual terms of the IK for `model` under `config`."""
+    w = config.weights
+    n = len(model.joint_names)
+    q = ca.SX.sym("q", n)
+    p = ca.SX.sym("p", N_PARAMS)
+    target = ca.reshape(p[0:15], 3, 5)  # column f = finger f (row-major (5, 3) input)
+    target_dir = ca.reshape(p[15:30], 3, 5)
+    dir_on = p[30]
+    q_ref = p[31:53]
+
+    frames = fingertip_frames(model, q)
+    terms: list[tuple[str, ca.SX]] = []
+    pos = [w.position * MM * (frames[f][0] - target[:, f]) for f in range(5)]
+    terms.append(("position", ca.vertcat(*pos)))
+
+    vec = []
+    t0 = target[:, 0]
+    span = max(w.pinch_far - w.pinch_near, 1e-9)
+    for f in range(1, 5):
+        d = ca.norm_2(target[:, f] - t0)
+        closing = ca.fmin(ca.fmax((w.pinch_far - d) / span, 0.0), 1.0)
+        weight = w.vector + w.pinch * closing
+        err = (frames[f][0] - frames[0][0]) - (target[:, f] - t0)
+        vec.append(weight * MM * err)
+    terms.append(("vector", ca.vertcat(*vec)))
+
+    dirs = [w.direction * dir_on * (frames[f][1][:, 2] - target_dir[:, f]) for f in range(5)]
+    terms.append(("direction", ca.vertcat(*dirs)))
+
+    coupling = [
+        sum(coef * q[model.joint_names.index(j)] for j, coef in c.coefficients.items()) - c.offset
+        for c in config.couplings
+    ]
+    if coupling:
+        rows = [c.weight * e for c, e in zip(config.couplings, coupling, strict=True)]
+        terms.append(("coupling", ca.vertcat(*rows)))
+
+    terms.append(("temporal", w.temporal * (q - q_ref)))
+
+    diag = [ca.norm_2(frames[f][0] - target[:, f]) for f in range(5)]
+    diag += [ca.norm_2((frames[f][0] - frames[0][0]) - (target[:, f] - t0)) for f in range(1, 5)]
+    diag += [dir_on * ca.norm_2(frames[f][1][:, 2] - target_dir[:, f]) for f in range(5)]
+    diag += coupling
+
+    blocks = {}
+    start = 0
+    for name, expr in terms:
+        blocks[name] = slice(start, start + expr.shape[0])
+        start += expr.shape[0]
+    residual = ca.vertcat(*[e for _, e in terms])
+    return Problem(
+        q, p, residual, blocks, ca.vertcat(*diag), model.lower.copy(), model.upper.copy()
+    )

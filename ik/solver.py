@@ -1,0 +1,250 @@
+"""SharpaIK: fingertip targets in the palm frame -> the 22 Sharpa Wave joint angles.
+
+Per frame: a box-constrained Gauss-Newton (one compiled CasADi step per iteration, its QP
+solved by daqp or qrqp, see `ik.gauss_newton`) warm-started from the previous solution;
+when it fails, the same problem goes to ipopt and the status says so. Built once per (hand
+model, config). One instance serves one thread: it keeps its buffers and its last solution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ik import gauss_newton
+from ik.config import RetargetConfig, load_config
+from ik.hand import HandModel, load_hand
+from ik.nlp import Nlp, build_nlp
+from ik.problem import Problem, build_problem, pack_params
+from ik.symbolic import fk_function
+
+METHODS = ("gn", "ipopt", "sqpmethod")
+
+
+@dataclass(frozen=True, slots=True)
+class SolveStatus:
+    """How one solve went, and the errors left at its solution."""
+
+    success: bool
+    method: str  # the method that produced the answer: "gn", "ipopt" or "sqpmethod"
+    fallback: bool  # the first method failed and ipopt was tried
+    reason: str  # why it stopped ("converged", "small step", "max_iter", ipopt's status...)
+    iterations: int
+    objective: float  # 0.5 |r|^2, mm^2
+    time_s: float
+    tip_error: np.ndarray  # (5,) m, fingertip position error
+    vector_error: np.ndarray  # (4,) m, thumb-to-finger vector error, index..little
+    direction_error: np.ndarray  # (5,) |z - target z|, zero without target poses
+    coupling: np.ndarray  # (k,) rad, coupling residuals in config order
+
+    def replace(self, **changes: object) -> SolveStatus:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class Counters:
+    """Running totals over the solver's life."""
+
+    solves: int = 0
+    failures: int = 0  # the first method failed
+    fallbacks_failed: int = 0  # ipopt failed too
+    iterations: int = 0
+
+
+class SharpaIK:
+    """Retarget fingertip positions or poses to the 22 Sharpa Wave joints.
+
+    `urdf` swaps in another description with the Sharpa joint and link names (the vendor's);
+    `config` another retargeting TOML; `compile=False` skips the C compiler; `method` picks
+    "gn" (default), "ipopt" or "sqpmethod" (the last two for comparisons).
+    """
+
+    def __init__(
+        self,
+        urdf: str | Path | None = None,
+        config: str | Path | RetargetConfig | None = None,
+        *,
+        method: str = "gn",
+        compile: bool = True,
+        cache_dir: str | Path | None = None,
+    ) -> None:
+        if method not in METHODS:
+            raise ValueError(f"method {method!r} is not one of {', '.join(METHODS)}")
+        self.model: HandModel = load_hand(urdf)
+        self.config = config if isinstance(config, RetargetConfig) else load_config(config)
+        self.problem: Problem = build_problem(self.model, self.config)
+        self.method = method
+        s = self.config.solver
+        self._stop = gauss_newton.Stopping(
+            max_iter=s.max_iter,
+            tol=s.tol,
+            ftol_abs=s.ftol_abs,
+            ftol_rel=s.ftol_rel,
+            ftol_stall=s.ftol_stall,
+            min_step=s.min_step,
+        )
+        cache = Path(cache_dir) if cache_dir is not None else None
+        self._step, self.qpsol = gauss_newton.build_step(self.problem, s.qpsol, compile, cache)
+        self._step.inputs[2][:] = self.model.lower
+        self._step.inputs[3][:] = self.model.upper
+        self._fk = fk_function(self.model)
+        self._nlps: dict[str, Nlp] = {}
+        self.neutral = _neutral(self.model)
+        self._last: np.ndarray | None = None
+        self.status: SolveStatus | None = None
+        self.counters = Counters()
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The 22 joint names in the Sharpa reference order."""
+        return self.model.joint_names
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the per-frame step runs as compiled C."""
+        return self._step.compiled
+
+    def reset(self) -> None:
+        """Forget the previous solution (the next solve starts from the neutral posture)."""
+        self._last = None
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """Fingertip positions (5, 3), palm frame, metres, of the joint vector q (22,)."""
+        return np.asarray(self._fk(np.asarray(q, dtype=np.float64))[0]).T.copy()
+
+    def solve(self, tips: np.ndarray, q_prev: np.ndarray | None = None) -> np.ndarray:
+        """Joint angles (22,) for fingertip targets (5, 3) positions or (5, 4, 4) poses.
+
+        `q_prev` is the warm start and the reference of the temporal term; by default the
+        previous solution of this solver (or the neutral posture after `reset`).
+        """
+        t0 = time.perf_counter()
+        pos, dirs = _targets(tips)
+        if q_prev is not None:
+            ref = _joints(q_prev)
+        else:
+            ref = self.neutral if self._last is None else self._last
+        q0 = np.clip(ref, self.model.lower, self.model.upper)
+        params = self._step.inputs[1]
+        pack_params(pos, dirs, q0, out=params)
+        if self.method == "gn":
+            q = self._solve_gn(q0, t0)
+        else:
+            q = self._solve_nlp(self.method, q0, params, False, t0)
+        self._last = q
+        self.counters.solves += 1
+        self.counters.iterations += self.status.iterations
+        return q.copy()
+
+    def solve_sequence(self, tips: np.ndarray, q_prev: np.ndarray | None = None) -> np.ndarray:
+        """Joint angles (N, 22) for a sequence of targets (N, 5, 3) or (N, 5, 4, 4)."""
+        tips = np.asarray(tips, dtype=np.float64)
+        if tips.ndim not in (3, 4):
+            raise ValueError(f"tips must be (N, 5, 3) or (N, 5, 4, 4), got {tips.shape}")
+        out = np.empty((len(tips), len(self.joint_names)))
+        q = q_prev
+        for k, frame in enumerate(tips):
+            q = out[k] = self.solve(frame, q)
+        return out
+
+    def _solve_gn(self, q0: np.ndarray, t0: float) -> np.ndarray:
+        res = gauss_newton.solve(self._step, q0, self._stop)
+        q = np.clip(res.q, self.model.lower, self.model.upper, out=res.q)
+        out = self._step.outputs
+        self.status = self._status(
+            res.converged, "gn", False, res.reason, res.iterations, out[1][0], out[4], t0
+        )
+        if res.converged:
+            return q
+        self.counters.failures += 1
+        if not self.config.solver.fallback:
+            return q
+        first = self.status
+        # From the Gauss-Newton end point: no worse than q0, and usually close.
+        q_ip = self._solve_nlp("ipopt", q, self._step.inputs[1].copy(), True, t0)
+        if self.status.success or self.status.objective < first.objective:
+            return q_ip
+        self.status = first.replace(fallback=True, time_s=self.status.time_s)
+        return q  # ipopt did no better: keep the Gauss-Newton answer
+
+    def _solve_nlp(
+        self, name: str, q0: np.ndarray, params: np.ndarray, fallback: bool, t0: float
+    ) -> np.ndarray:
+        nlp = self._nlps.get(name)
+        if nlp is None:
+            nlp = self._nlps[name] = build_nlp(self.problem, name, self.config.solver)
+        sol = nlp.solver(x0=q0, p=params, lbx=self.model.lower, ubx=self.model.upper)
+        stats = nlp.solver.stats()
+        q = np.clip(np.asarray(sol["x"]).ravel(), self.model.lower, self.model.upper)
+        success = bool(stats.get("success", False))
+        if fallback and not success:
+            self.counters.fallbacks_failed += 1
+        self.status = self._status(
+            success,
+            name,
+            fallback,
+            str(stats.get("return_status", "")),
+            int(stats.get("iter_count", 0)),
+            float(sol["f"]),
+            np.asarray(nlp.diagnostics(q, params)).ravel(),
+            t0,
+        )
+        return q
+
+    def _status(
+        self,
+        success: bool,
+        method: str,
+        fallback: bool,
+        reason: str,
+        iterations: int,
+        objective: float,
+        diag: np.ndarray,
+        t0: float,
+    ) -> SolveStatus:
+        k = len(self.config.couplings)
+        return SolveStatus(
+            success=success,
+            method=method,
+            fallback=fallback,
+            reason=reason,
+            iterations=iterations,
+            objective=float(objective),
+            time_s=time.perf_counter() - t0,
+            tip_error=diag[0:5].copy(),
+            vector_error=diag[5:9].copy(),
+            direction_error=diag[9:14].copy(),
+            coupling=diag[14 : 14 + k].copy(),
+        )
+
+
+def _neutral(model: HandModel) -> np.ndarray:
+    """A relaxed, slightly flexed posture (away from the straight-finger singularity)."""
+    q = 0.3 * model.upper
+    q[[i for i, n in enumerate(model.joint_names) if n.endswith("_AA")]] = 0.0
+    return np.clip(q, model.lower, model.upper)
+
+
+def _targets(tips: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    a = np.asarray(tips, dtype=np.float64)
+    if a.shape == (5, 3):
+        pos, dirs = a, None
+    elif a.shape == (5, 4, 4):
+        pos, dirs = a[:, :3, 3], a[:, :3, 2]
+    else:
+        raise ValueError(f"tips must be (5, 3) positions or (5, 4, 4) poses, got {a.shape}")
+    if not np.all(np.isfinite(pos)) or (dirs is not None and not np.all(np.isfinite(dirs))):
+        raise ValueError("tips contain NaN or infinite values")
+    return pos, dirs
+
+
+def _joints(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (22,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"q_prev must be 22 finite joint angles, got shape {q.shape}")
+    return q

@@ -1,0 +1,150 @@
+"""Retargeting benchmark: our Gauss-Newton IK against ipopt on the same problem.
+
+    python -m tools.bench.ik [--seconds 60] [--random 300] [--sqpmethod] [--vendor-urdf PATH]
+
+Three target sets: `trajectory`, the robot's own fingertips along the scripted 30 Hz
+demonstration (reachable, warm-started frame to frame); `random`, the fingertips of random
+joint vectors, each solved cold from the neutral posture (reachable); `human`, exoskeleton
+FK of the same demonstration in the palm frame, as poses (a larger hand: partly out of
+reach). For each solver: ms per frame p50/p95/p99/max, frames per CPU-second, iterations,
+failures (the first method did not converge) and fallbacks, fingertip and thumb-to-finger
+vector errors, coupling residuals and joint-limit violations, then the ipopt/ours ratios.
+Targets: p50 <= 0.25 ms, p99 <= 1 ms, >= 2000 frames/s per core offline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file: this folder would shadow the `ik` package
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent]
+
+import numpy as np
+
+from drivers.scene import Scene
+from ik import SharpaIK
+from ik.exo_fk import load_exo
+
+
+def target_sets(ik: SharpaIK, seconds: float, n_random: int) -> dict[str, tuple[np.ndarray, bool]]:
+    """name -> (targets, cold start per frame)."""
+    scene = Scene()
+    times = np.arange(0.0, seconds, 1.0 / 30.0)
+    q = np.array([np.clip(scene.joints(t), ik.model.lower, ik.model.upper) for t in times])
+    rng = np.random.default_rng(0)
+    q_rand = rng.uniform(ik.model.lower, ik.model.upper, (n_random, len(ik.joint_names)))
+    exo = load_exo()
+    human = exo.fingertip_poses(np.array([scene.joints(t) for t in times]))
+    return {
+        "trajectory": (ik.model.tips(q), False),
+        "random": (ik.model.tips(q_rand), True),
+        "human": (human, False),
+    }
+
+
+def run(ik: SharpaIK, targets: np.ndarray, cold: bool) -> dict[str, float]:
+    """Solve every frame in order; timings and errors."""
+    ik.reset()
+    n = len(targets)
+    ms = np.empty(n)
+    iters = np.empty(n)
+    ok = np.empty(n, dtype=bool)
+    fallback = np.empty(n, dtype=bool)
+    tip = np.empty((n, 5))
+    vec = np.empty((n, 4))
+    coupling = []
+    sol = np.empty((n, len(ik.joint_names)))
+    cpu0 = time.process_time()
+    for k in range(n):
+        t0 = time.perf_counter()
+        sol[k] = ik.solve(targets[k], ik.neutral if cold else None)
+        ms[k] = (time.perf_counter() - t0) * 1e3
+        s = ik.status
+        iters[k], ok[k], fallback[k] = s.iterations, s.success and not s.fallback, s.fallback
+        tip[k], vec[k] = s.tip_error, s.vector_error
+        coupling.append(s.coupling)
+    cpu = time.process_time() - cpu0
+    over = np.maximum(sol - ik.model.upper, ik.model.lower - sol).max()
+    return {
+        "p50": np.median(ms),
+        "p95": np.percentile(ms, 95),
+        "p99": np.percentile(ms, 99),
+        "max": ms.max(),
+        "fps_cpu": n / cpu,
+        "iter": iters.mean(),
+        "iter_max": iters.max(),
+        "fail": 1.0 - ok.mean(),
+        "fallback": fallback.mean(),
+        "tip_mean": tip.mean() * 1e3,
+        "tip_p95": np.percentile(tip, 95) * 1e3,
+        "tip_max": tip.max() * 1e3,
+        "vec_mean": vec.mean() * 1e3,
+        "vec_p95": np.percentile(vec, 95) * 1e3,
+        "coupling_rms": float(np.sqrt(np.mean(np.square(coupling)))) if coupling[0].size else 0.0,
+        "limit_excess": max(float(over), 0.0),
+    }
+
+
+HEADER = (
+    f"{'set':<17}{'solver':<10}{'p50':>7}{'p95':>7}{'p99':>7}{'max':>8}{'fr/cpu-s':>10}"
+    f"{'iter':>6}{'imax':>5}{'fail%':>7}{'fb%':>6}{'tip mean/p95/max mm':>22}"
+    f"{'vec mean/p95':>14}{'coupl':>7}{'limit':>7}"
+)
+
+
+def line(name: str, solver: str, r: dict[str, float]) -> str:
+    """One table row."""
+    return (
+        f"{name:<17}{solver:<10}{r['p50']:7.3f}{r['p95']:7.3f}{r['p99']:7.3f}{r['max']:8.2f}"
+        f"{r['fps_cpu']:10.0f}{r['iter']:6.2f}{r['iter_max']:5.0f}{100 * r['fail']:7.2f}"
+        f"{100 * r['fallback']:6.2f}"
+        f"{r['tip_mean']:8.3f}/{r['tip_p95']:.3f}/{r['tip_max']:.2f}".rjust(22)
+        + f"{r['vec_mean']:.3f}/{r['vec_p95']:.3f}".rjust(14)
+        + f"{r['coupling_rms']:7.3f}{r['limit_excess']:7.0e}"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print the table and the ratios."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="demonstration length (30 Hz)")
+    ap.add_argument("--random", type=int, default=300, help="number of random joint vectors")
+    ap.add_argument("--sqpmethod", action="store_true", help="also CasADi's nlpsol sqpmethod")
+    ap.add_argument("--vendor-urdf", help="hand URDF to use instead of the project's")
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    ours = SharpaIK(args.vendor_urdf)
+    print(f"built in {time.perf_counter() - t0:.2f} s, compiled step: {ours.compiled}")
+    solvers = {"gn": ours, "ipopt": SharpaIK(args.vendor_urdf, method="ipopt")}
+    if args.sqpmethod:
+        solvers["sqpmethod"] = SharpaIK(args.vendor_urdf, method="sqpmethod")
+    sets = target_sets(ours, args.seconds, args.random)
+    print("ms per frame; errors in mm; coupling RMS in rad; limit: worst excess in rad")
+    print(HEADER)
+    results: dict[tuple[str, str], dict[str, float]] = {}
+    for name, (targets, cold) in sets.items():
+        for solver, ik in solvers.items():
+            results[name, solver] = r = run(ik, targets, cold)
+            print(line(f"{name}({len(targets)})", solver, r))
+    print("\nratios ipopt / gn (time per frame p50, p95; frames per CPU-second gn / ipopt)")
+    for name in sets:
+        a, b = results[name, "gn"], results[name, "ipopt"]
+        print(
+            f"  {name:<11} p50 x{b['p50'] / a['p50']:.1f}  p95 x{b['p95'] / a['p95']:.1f}  "
+            f"throughput x{a['fps_cpu'] / b['fps_cpu']:.1f}"
+        )
+    traj = results["trajectory", "gn"]
+    print(
+        f"\ntargets (trajectory, gn): p50 {traj['p50']:.3f} <= 0.25 ms "
+        f"{'ok' if traj['p50'] <= 0.25 else 'MISSED'}; p99 {traj['p99']:.3f} <= 1 ms "
+        f"{'ok' if traj['p99'] <= 1.0 else 'MISSED'}; {traj['fps_cpu']:.0f} >= 2000 frames/s "
+        f"{'ok' if traj['fps_cpu'] >= 2000 else 'MISSED'}"
+    )
+
+
+if __name__ == "__main__":
+    main()
