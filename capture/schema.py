@@ -13,6 +13,7 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 from google.protobuf.descriptor import FileDescriptor
@@ -44,6 +45,18 @@ _MESSAGES: dict[str, list[tuple[str, int, int, int, str]]] = {
         ("device_time_ns", 3, F.TYPE_INT64, _OPT, ""),
         ("serial", 4, F.TYPE_STRING, _OPT, ""),
         ("tracking", 5, F.TYPE_BOOL, _OPT, ""),
+    ],
+    "SharpaJoints": [  # derived: the exo retargeted to the Sharpa Wave hand (ik.SharpaIK)
+        ("timestamp", 1, F.TYPE_MESSAGE, _OPT, ".google.protobuf.Timestamp"),
+        ("source_seq", 2, F.TYPE_UINT64, _OPT, ""),  # the /exo/encoders seq it came from
+        ("names", 3, F.TYPE_STRING, _REP, ""),  # Sharpa reference joint order
+        ("positions", 4, F.TYPE_DOUBLE, _REP, ""),  # rad
+        ("success", 5, F.TYPE_BOOL, _OPT, ""),
+        ("method", 6, F.TYPE_STRING, _OPT, ""),  # solver that produced it ("gn", "ipopt")
+        ("fallback", 7, F.TYPE_BOOL, _OPT, ""),
+        ("iterations", 8, F.TYPE_UINT32, _OPT, ""),
+        ("tip_error_m", 9, F.TYPE_DOUBLE, _REP, ""),  # per fingertip, thumb..little
+        ("solve_time_s", 10, F.TYPE_DOUBLE, _OPT, ""),
     ],
     "KeyValue": [
         ("key", 1, F.TYPE_STRING, _OPT, ""),
@@ -105,6 +118,7 @@ def _cls(name: str) -> Any:
 FsrSample = _cls("FsrSample")
 ExoSample = _cls("ExoSample")
 TrackerSample = _cls("TrackerSample")
+SharpaJoints = _cls("SharpaJoints")
 KeyValue = _cls("KeyValue")
 DeviceHealth = _cls("DeviceHealth")
 Diagnostics = _cls("Diagnostics")
@@ -119,7 +133,9 @@ __all__ = [
     "FsrSample",
     "KeyValue",
     "PoseInFrame",
+    "PosesInFrame",
     "RawImage",
+    "SharpaJoints",
     "TrackerSample",
     "file_descriptor_set",
     "set_time",
