@@ -18,6 +18,7 @@ from pathlib import Path
 
 from calibration.store import CalibrationError, RigCalibration
 from capture.episode import find_unfinished, repair_episode
+from capture.live import LiveView, ViewerError, builder_for, open_live
 from capture.recorder import EpisodeSummary, Recorder
 from capture.rig import RigFileError, load_rig
 from capture.setup import RigSession, open_rig, software_version
@@ -57,7 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="simulated demonstration seed (--sim)")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds to settle clocks (2)")
-    p.add_argument("--live", action="store_true", help="stream to a Rerun viewer")
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="stream to a Rerun viewer: a local one with a display, else served on 127.0.0.1 "
+        "(the URL is printed)",
+    )
+    p.add_argument(
+        "--live-url",
+        metavar="URL",
+        help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log driver details")
     return p
 
@@ -182,7 +193,14 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    rec = session.recorder(calibration)
+    live: LiveView | None = None
+    if args.live or args.live_url:
+        try:
+            live = open_live(args.live_url, builder_for(calibration), session.devices)
+        except BaseException:
+            session.close()
+            raise
+    rec = session.recorder(calibration, on_sample=live.on_sample if live else None)
     status = StatusLine(sys.stderr)
     summaries: list[EpisodeSummary] = []
     try:
@@ -219,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
         if last is not None:
             summaries.append(last)
             print_summary(last, sys.stdout)
+        if live is not None:
+            live.close()
         session.close()
     failed = [s for s in summaries if s.write_error]
     return 1 if failed else 0
@@ -243,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return run(args)
-    except (UsageError, RigFileError, CalibrationError, DeviceError) as e:
+    except (UsageError, RigFileError, CalibrationError, DeviceError, ViewerError) as e:
         print(f"uvta-capture: {e}", file=sys.stderr)
         return 2
 
