@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import struct
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -259,7 +260,7 @@ def repair_episode(path: Path, backup: bool = True) -> RepairReport:
                     )
                     counts["attachments"] += 1
                 good_bytes = src.tell()
-        except (McapError, EOFError, ValueError, KeyError, OSError):
+        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
             pass  # the torn tail: everything before it is already copied
         for ch in pending:  # channels that never got a message still belong to the file
             out.register_channel(

@@ -116,3 +116,19 @@ def test_live_file_is_not_taken_for_unfinished(tmp_path: Path) -> None:
         assert list(find_unfinished(tmp_path)) == []
     finally:
         w.close()
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.5, 0.77, 0.95])
+def test_repair_of_a_file_cut_anywhere_keeps_a_gap_free_prefix(tmp_path: Path, fraction) -> None:
+    whole = tmp_path / "whole.mcap"
+    w = EpisodeWriter(whole, EpisodeFileConfig(flush_interval_s=0.0, chunk_size=4096))
+    for i in range(3000):
+        w.write("/tactile/fsr", FsrSample(seq=i, counts=[i % 4096] * 20), i, i)
+    w.close()
+    cut = tmp_path / "cut.mcap"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: int(len(data) * fraction)])  # torn anywhere, even mid-index
+    report = repair_episode(cut)
+    seqs = [r[3].seq for r in read_all(cut)]
+    assert seqs == list(range(len(seqs)))
+    assert report.messages == len(seqs) > 0
