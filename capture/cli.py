@@ -13,8 +13,11 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from calibration.store import CalibrationError, RigCalibration
 from capture.episode import find_unfinished, repair_episode
@@ -104,6 +107,14 @@ def _load_calibration(args: argparse.Namespace, session: RigSession) -> RigCalib
     if args.require_calibration:
         raise UsageError("no calibration: pass --calibration FILE (made by uvta-calibrate)")
     return None
+
+
+def _live_retarget() -> Callable[[np.ndarray], np.ndarray]:
+    """Exo angles -> Sharpa joints for the live view's hand (its own solver instance)."""
+    from ik import SharpaIK, load_exo
+
+    exo, ik = load_exo(), SharpaIK()
+    return lambda angles: ik.solve(exo.fingertips(angles))
 
 
 def _repair_unfinished(root: Path) -> None:
@@ -196,7 +207,9 @@ def run(args: argparse.Namespace) -> int:
     live: LiveView | None = None
     if args.live or args.live_url:
         try:
-            live = open_live(args.live_url, builder_for(calibration), session.devices)
+            live = open_live(
+                args.live_url, builder_for(calibration), session.devices, retarget=_live_retarget()
+            )
         except BaseException:
             session.close()
             raise
