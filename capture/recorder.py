@@ -24,11 +24,13 @@ from capture.clock import CaptureClock, ClockConfig
 from capture.episode import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 from capture.schema import DeviceHealth, Diagnostics, KeyValue, set_time
 from capture.topics import DIAGNOSTICS, MessageBuilder
-from drivers.base import Device, Health, Sample
+from drivers.base import Device, Health, Sample, TrackerPose
 
 log = logging.getLogger(__name__)
 
 _DIAG_INTERVAL_NS = 1_000_000_000
+_IDLE_NS = 100_000_000  # no sample for this long: the writer is not behind anything
+_STOP_WAIT_S = 20.0  # how long stopping an episode waits for a writer that fell behind
 
 
 @dataclass
@@ -104,6 +106,10 @@ class Recorder:
         self.epoch_offset_ns = time.time_ns() - time.monotonic_ns()
         self.backlog_peak = 0
         self.writer_cpu_s = 0.0
+        self._last_arrival = 0  # newest host arrival the writer has handled (monotonic ns)
+        self.sample_errors = 0  # samples the writer failed on (logged, episode degraded)
+        self._urgent: _Call | None = None  # work that may not wait for the backlog
+        self._urgent_skipped = 0
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -149,21 +155,50 @@ class Recorder:
         now = self.now_ns()
         for name, data in metadata.items():
             writer.add_metadata(name, data)
+        writer.add_metadata("uvta.clock", self.clock_metadata())
         for name, data, media_type in attachments:
             writer.add_attachment(name, data, media_type, now)
         health = {d.stream: d.health() for d in self.devices}
         with self._lock:
             self._episode = _Open(writer=writer, start_ns=now, health_at_start=health)
 
-    def stop_episode(self) -> EpisodeSummary:
-        """Close the open episode after everything already received is written."""
-        self.drain()
+    def stop_episode(self, wait_s: float = _STOP_WAIT_S) -> EpisodeSummary:
+        """Close the open episode after everything already received is written.
+
+        A writer that fell far behind (a starved machine) gets `wait_s`; then the episode
+        ends where the writer is, and the samples it had not reached are reported missing.
+        """
+        if self._episode is None:
+            raise RuntimeError("no episode is being recorded")
+        thread = self._thread
+        if thread is None or not thread.is_alive():
+            return self._finish_episode()
+        # The writer thread owns the file: it closes it, after the samples queued before now.
+        call = _Call(self._finish_episode)
+        self._queue.put(call)  # type: ignore[arg-type]
+        if not call.done.wait(wait_s):
+            log.warning("recorder %d samples behind: ending the episode", self._queue.qsize())
+            self._urgent = call  # run before the writer's next sample
+        while not call.done.wait(1.0):
+            if not thread.is_alive():  # the writer died: nobody else will close the file
+                call.run()
+        if call.error is not None:
+            raise call.error
+        return call.result
+
+    def _finish_episode(self) -> EpisodeSummary:
         with self._lock:
             ep, self._episode = self._episode, None
         if ep is None:
             raise RuntimeError("no episode is being recorded")
         drops, problems = self._device_report(ep)
         problems = ep.problems + problems
+        if self._urgent_skipped:
+            problems.append(
+                f"recorder fell behind: the last {self._urgent_skipped} samples received "
+                "were not written"
+            )
+            self._urgent_skipped = 0
         streams = dict(ep.streams)
         summary = EpisodeSummary(
             path=ep.writer.path,
@@ -189,9 +224,9 @@ class Recorder:
 
     def drain(self, timeout_s: float = 10.0) -> None:
         """Wait until the writer has handled everything enqueued so far."""
-        done = threading.Event()
-        self._queue.put(_Marker(done))  # type: ignore[arg-type]
-        if not done.wait(timeout_s):
+        call = _Call(lambda: None)
+        self._queue.put(call)  # type: ignore[arg-type]
+        if not call.done.wait(timeout_s):
             log.warning("recorder backlog did not drain within %.0f s", timeout_s)
 
     @property
@@ -202,6 +237,15 @@ class Recorder:
     def now_ns(self) -> int:
         """Epoch nanoseconds on the session's host clock."""
         return time.monotonic_ns() + self.epoch_offset_ns
+
+    def clock_metadata(self) -> dict[str, str]:
+        """How the file's times were made: epoch offset, per-device clock kind and latency."""
+        out = {"epoch_offset_ns": str(self.epoch_offset_ns)}  # epoch ns = monotonic ns + this
+        for stream, kind in sorted(self._clock_of.items()):
+            out[f"device_clock.{stream}"] = kind
+        for stream, ns in sorted(self._latency.items()):
+            out[f"latency_ns.{stream}"] = str(ns)
+        return out
 
     def clock_state(self, stream: str) -> Any:
         """The estimator's state for a stream (None before its first sample)."""
@@ -228,16 +272,23 @@ class Recorder:
         next_diag = time.monotonic_ns() + _DIAG_INTERVAL_NS
         prev_health: dict[str, Health] = {}
         while True:
+            urgent, self._urgent = self._urgent, None
+            if urgent is not None and not urgent.done.is_set():
+                self._urgent_skipped = self._queue.qsize()
+                urgent.run()
             try:
                 item = self._queue.get(timeout=0.1)
             except queue.Empty:
                 item = _IDLE
             if item is None:
                 break
-            if isinstance(item, _Marker):
-                item.done.set()
+            if isinstance(item, _Call):
+                item.run()
             elif item is not _IDLE:
-                self._handle(item)
+                try:
+                    self._handle(item)
+                except Exception as e:  # one bad sample must not stop the writer (and all)
+                    self._sample_failed(item, e)
                 self.backlog_peak = max(self.backlog_peak, self._queue.qsize())
             now = time.monotonic_ns()
             ep = self._episode
@@ -254,12 +305,14 @@ class Recorder:
 
     def _handle(self, sample: Sample) -> None:
         capture = self.capture_time_ns(sample) + self.epoch_offset_ns
+        self._last_arrival = max(self._last_arrival, sample.host_arrival_ns)
         if self._on_sample is not None:
             self._on_sample(sample, capture)
         ep = self._episode
         if ep is None or ep.error:
-            for _ in self.builder.build(sample, capture):  # keep /tf state current
-                pass
+            if isinstance(sample.payload, TrackerPose):  # keep the /tf state current
+                for _ in self.builder.build(sample, capture):
+                    pass
             return
         arrival = sample.host_arrival_ns + self.epoch_offset_ns
         try:
@@ -272,6 +325,15 @@ class Recorder:
         st.samples += 1
         st.first_ns = capture if st.first_ns is None else st.first_ns
         st.last_ns = capture
+
+    def _sample_failed(self, sample: Sample, e: Exception) -> None:
+        self.sample_errors += 1
+        if self.sample_errors == 1:
+            log.exception("%s: sample could not be recorded", sample.stream)
+        ep = self._episode
+        problem = f"{sample.stream}: samples could not be recorded ({type(e).__name__}: {e})"
+        if ep is not None and problem not in ep.problems:
+            ep.problems.append(problem)
 
     def _fail(self, ep: _Open, e: EpisodeWriteError) -> None:
         ep.error = str(e)
@@ -307,8 +369,17 @@ class Recorder:
             for k, v in sorted(h.extra.items()):
                 dh.extra.append(KeyValue(key=str(k), value=str(v)))
             msg.devices.append(dh)
-        t = now_mono + self.epoch_offset_ns
-        ep.writer.write(DIAGNOSTICS, msg, t, t)
+        # Logged at the arrival time the writer has reached: a writer running behind must not
+        # stamp them ahead of the samples still queued, which the never-decreasing log_time
+        # would then clamp forward. With nothing arriving, they are logged now.
+        idle = self._queue.empty() and now_mono - self._last_arrival > _IDLE_NS
+        log_time = now_mono if idle else self._last_arrival
+        ep.writer.write(
+            DIAGNOSTICS,
+            msg,
+            log_time + self.epoch_offset_ns,
+            now_mono + self.epoch_offset_ns,
+        )
         return current
 
     def _device_report(self, ep: _Open) -> tuple[dict[str, int], list[str]]:
@@ -328,9 +399,24 @@ class Recorder:
         return drops, problems
 
 
-@dataclass
-class _Marker:
-    done: threading.Event
+class _Call:
+    """Work for the writer thread, run in queue order; the caller waits on `done`."""
+
+    def __init__(self, fn: Callable[[], Any]) -> None:
+        self.fn = fn
+        self.done = threading.Event()
+        self.result: Any = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        if self.done.is_set():  # already run ahead of its place in the queue
+            return
+        try:
+            self.result = self.fn()
+        except BaseException as e:  # handed to the waiting caller
+            self.error = e
+        finally:
+            self.done.set()
 
 
 _IDLE = object()

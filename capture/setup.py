@@ -60,6 +60,18 @@ class SimOptions:
     )
 
 
+@dataclass
+class SimHandles:
+    """The simulated rig's emulators, so that tests and benchmarks can compare what was sent
+    (and inject faults). Read the exo log and the tracker log before `RigSession.close()`."""
+
+    fsr: Any  # drivers.fsr_emulator.FsrEmulator: .sent(), .unplug(s)
+    exo: Any  # SlcanEmulator or EncoderNodes: .log()
+    camera: Any  # the camera's PacedSource: .log
+    tracker_log: Path  # the tracker child's pose file (drivers.tracker_emulator format)
+    scene_t0_ns: int  # host monotonic ns of scene time 0
+
+
 class RigSession:
     """The devices of one capture run, what started them, and what describes them."""
 
@@ -71,12 +83,14 @@ class RigSession:
         latency_ns: dict[str, int],
         rig_description: dict[str, Any],
         rig_text: str,
+        sim: SimHandles | None = None,
     ) -> None:
         self.devices = devices
         self.calibration = calibration  # the simulated rig knows its own ground truth
         self.latency_ns = latency_ns
         self.rig_description = rig_description
         self.rig_text = rig_text
+        self.sim = sim  # the emulators behind a simulated rig, None for real hardware
         self._closers = closers
 
     def describe(self) -> str:
@@ -185,7 +199,8 @@ def _fsr(s: FsrSection) -> Device:
 
 
 def _exo(s: ExoSection) -> Device:
-    from drivers.exo import ExoCalibration, ExoConfig, ExoDriver
+    from drivers.exo import ExoConfig, ExoDriver
+    from drivers.exo_codec import ExoCalibration
 
     cal = ExoCalibration.load(s.calibration) if s.calibration else ExoCalibration()
     return ExoDriver(
@@ -270,15 +285,15 @@ def open_sim(options: SimOptions) -> RigSession:
         exo_cfg = EmulatorConfig(seed=options.seed, scene_t0=scene_t0_ns / 1e9)
         if options.exo_transport == "slcan":
             (workdir / "exo").mkdir()
-            slcan = SlcanEmulator(workdir / "exo", exo_cfg).start()
-            closers.append(slcan.close)
+            exo_emu: Any = SlcanEmulator(workdir / "exo", exo_cfg).start()
+            closers.append(exo_emu.close)
             exo = ExoDriver(
-                ExoConfig(interface="slcan", channel=slcan.channel, rate_hz=options.exo_rate_hz)
+                ExoConfig(interface="slcan", channel=exo_emu.channel, rate_hz=options.exo_rate_hz)
             )
         else:
             channel = f"uvta-sim-{id(workdir)}"
-            nodes = EncoderNodes.on_virtual(channel, exo_cfg).start()
-            closers.append(nodes.stop)
+            exo_emu = EncoderNodes.on_virtual(channel, exo_cfg).start()
+            closers.append(exo_emu.stop)
             exo = ExoDriver(
                 ExoConfig(interface="virtual", channel=channel, rate_hz=options.exo_rate_hz)
             )
@@ -296,11 +311,13 @@ def open_sim(options: SimOptions) -> RigSession:
             source = VideoFileSource(options.camera)
         camera = FisheyeCamera(source, nominal_fps=source.fps)
 
+        tracker_log = workdir / "tracker-poses.csv"
         trackers = SyntheticChildTrackerSource(
             SceneConfig(seed=options.seed),
             rate_hz=options.tracker_rate_hz,
             seed=options.seed,
             scene_t0_ns=scene_t0_ns,
+            log_path=tracker_log,
         )
     except BaseException:
         for close in reversed(closers):
@@ -312,6 +329,8 @@ def open_sim(options: SimOptions) -> RigSession:
         **asdict(options),
     }
     latency = {k: v * 1000 for k, v in options.latency_us.items()}
+    handles = SimHandles(fsr_emu, exo_emu, source, tracker_log, scene_t0_ns)
+    devices: list[Device] = [fsr, exo, camera, trackers]
     return RigSession(
-        [fsr, exo, camera, trackers], closers, simulated_calibration(), latency, description, ""
+        devices, closers, simulated_calibration(), latency, description, "", sim=handles
     )
