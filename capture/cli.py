@@ -60,7 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="refuse to record without a calibration file",
     )
     p.add_argument("--seed", type=int, default=0, help="simulated demonstration seed (--sim)")
-    p.add_argument("--warmup", type=float, default=2.0, help="seconds to settle clocks (2)")
+    p.add_argument(
+        "--warmup",
+        type=float,
+        default=12.0,
+        help="seconds the clocks learn before the first episode (12: a 100 ppm device clock "
+        "shows its skew against 1 ms USB polling only after ~10 s)",
+    )
     p.add_argument(
         "--live",
         action="store_true",
@@ -219,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         rec.start()
         print(f"rig started: {session.describe()}", file=sys.stderr)
+        if args.warmup > 0:
+            print(f"learning device clocks for {args.warmup:.0f} s...", file=sys.stderr)
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
         if args.episodes is not None:
             for _ in range(args.episodes):

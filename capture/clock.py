@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+_LATE_RESET_S = 2.0  # samples still arriving late after this long: the clock stepped
+
 
 @dataclass(frozen=True)
 class ClockConfig:
@@ -24,7 +26,7 @@ class ClockConfig:
     bin_s: float = 0.5  # envelope resolution: minimum of d per bin
     window_s: float = 30.0  # bins used for the offset + skew fit
     latency_ns: int = 0  # constant transport latency of this device, from calibration
-    reset_s: float = 0.5  # a sample further than this off the line is a discontinuity
+    reset_s: float = 0.5  # below the line by more: the clock jumped; above: a late sample
     min_fit_bins: int = 4  # below this, skew is taken as 0
 
 
@@ -58,11 +60,17 @@ class CaptureClock:
         self._cur: tuple[float, float] | None = None
         self._a = 0.0  # offset of the line at x = 0, relative to _anchor_d
         self._s = 0.0  # skew (dimensionless)
+        self._last_x = 0.0  # newest device time seen, relative to the anchor
+        self._late_since: int | None = None  # arrival of the first of a run of late samples
 
     def reset(self) -> None:
         """Forget the fit: call when the device clock restarted or the stream reconnected."""
         self._clear()
         self.resets += 1
+
+    def _restart(self, device_time_ns: int, arrival_ns: int) -> int:
+        self.reset()
+        return self.update(device_time_ns, arrival_ns)
 
     def state(self) -> ClockState:
         """The current fit, for /diagnostics."""
@@ -82,11 +90,24 @@ class CaptureClock:
         x = float(device_time_ns - self._anchor_dev)
         d = float(arrival_ns - device_time_ns - self._anchor_d)
         line = self._a + self._s * x
-        if abs(d - line) > self.config.reset_s * 1e9 or x < -self._bin_ns:
-            # Device clock jumped (reset, replug with a new epoch) or host was stalled for
-            # longer than any plausible delivery delay: start the fit again from here.
-            self.reset()
-            return self.update(device_time_ns, arrival_ns)
+        limit = self.config.reset_s * 1e9
+        if d < line - limit or x < self._last_x - self._bin_ns:
+            # The device clock jumped forward or went backwards (a rebooted board, a replug
+            # with a new epoch): the old fit means nothing now.
+            return self._restart(device_time_ns, arrival_ns)
+        if d > line + limit:
+            # Late: a starved host delivers its backlog seconds after capture, in a burst. That
+            # says nothing about the clock, unless samples go on arriving late for a while
+            # (the device clock stepped back while its counter kept going up, e.g. a board
+            # that restarts and carries its count on).
+            if self._late_since is None:
+                self._late_since = arrival_ns
+            elif arrival_ns - self._late_since > _LATE_RESET_S * 1e9:
+                return self._restart(device_time_ns, arrival_ns)
+            self._last_x = max(self._last_x, x)
+            return device_time_ns + self._anchor_d + round(line) - self.config.latency_ns
+        self._late_since = None
+        self._last_x = max(self._last_x, x)
         if d < line:
             if self._cur is not None or self._bins:
                 self.drops += 1

@@ -56,7 +56,7 @@ class SimOptions:
     # Constant delivery latencies of the emulated transports, as a latency calibration would
     # measure them (the envelope of arrival - capture): USB bursts, pty, pipe.
     latency_us: dict[str, int] = field(
-        default_factory=lambda: {"fsr": 40, "exo": 0, "camera/wrist": 0, "tracker": 30}
+        default_factory=lambda: {"fsr": 240, "exo": 0, "camera/wrist": 0, "tracker": 630}
     )
 
 

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from capture.schema import (
     CompressedImage,
@@ -58,20 +57,51 @@ def _fill_pose(pose: Any, position: np.ndarray, quaternion: np.ndarray) -> None:
     o.x, o.y, o.z, o.w = (float(v) for v in quaternion)
 
 
-def _fill_transform(tf: Any, parent: str, child: str, m: np.ndarray, time_ns: int) -> None:
+def _fill_transform(
+    tf: Any, parent: str, child: str, m: np.ndarray, time_ns: int, q: np.ndarray | None = None
+) -> None:
     set_time(tf.timestamp, time_ns)
     tf.parent_frame_id, tf.child_frame_id = parent, child
     tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in m[:3, 3])
-    q = Rotation.from_matrix(m[:3, :3]).as_quat()
     r = tf.rotation
-    r.x, r.y, r.z, r.w = (float(v) for v in q)
+    r.x, r.y, r.z, r.w = (float(v) for v in (_matrix_quat(m) if q is None else q))
 
 
+# Closed-form rotation conversions: scipy's Rotation costs ~0.1 ms a call, and the writer
+# thread converts every tracker pose (500 a second).
 def _pose_matrix(p: TrackerPose) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = Rotation.from_quat(p.quaternion).as_matrix()
-    m[:3, 3] = p.position
+    x, y, z, w = (float(v) for v in p.quaternion)
+    n = x * x + y * y + z * z + w * w
+    s = 2.0 / n if n > 0 else 0.0
+    m = np.array(
+        [
+            [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w), p.position[0]],
+            [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w), p.position[1]],
+            [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y), p.position[2]],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
     return m
+
+
+def _matrix_quat(m: np.ndarray) -> np.ndarray:
+    """x, y, z, w of the rotation part of a 4x4 (Shepperd's method, w >= 0)."""
+    r = m[:3, :3]
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = [s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = [(r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s]
+    q = np.array(q)
+    return -q if q[3] < 0 else q
 
 
 class MessageBuilder:
@@ -85,6 +115,7 @@ class MessageBuilder:
     def __init__(self, wrist_T_tracker: np.ndarray, wrist_T_camera: np.ndarray) -> None:
         self._tracker_T_wrist = np.linalg.inv(wrist_T_tracker)
         self._wrist_T_camera = np.asarray(wrist_T_camera, dtype=float)
+        self._camera_q = _matrix_quat(self._wrist_T_camera)  # constant: convert once
         self._lighthouse_T_reference: np.ndarray | None = None
         self.world_T_wrist: np.ndarray | None = None  # the latest, for live views
 
@@ -139,5 +170,7 @@ class MessageBuilder:
             )
             tfs = FrameTransforms()
             _fill_transform(tfs.transforms.add(), WORLD, WRIST, self.world_T_wrist, time_ns)
-            _fill_transform(tfs.transforms.add(), WRIST, CAMERA, self._wrist_T_camera, time_ns)
+            _fill_transform(
+                tfs.transforms.add(), WRIST, CAMERA, self._wrist_T_camera, time_ns, self._camera_q
+            )
             yield Out(TF, tfs)

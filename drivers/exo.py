@@ -97,6 +97,9 @@ class ExoDriver(Device):
         self.config = cfg = config or ExoConfig()
         super().__init__(cfg.stream)
         self._name = f"exo {cfg.interface}:{cfg.channel}"
+        # Samples carry the host time their SYNC went out (when the encoders latched), or
+        # nothing when an adapter makes the SYNC.
+        self.device_clock = "host" if cfg.send_sync else "none"
         _validate(cfg, self._name)
         self._bus: can.BusABC | None = None
         self._bus_ok = threading.Event()
@@ -262,7 +265,7 @@ class ExoDriver(Device):
                         asm.on_foreign_sync(msg.data[0], now)
             if now >= next_check:  # timeouts and health, every 10 ms
                 next_check = now + 10_000_000
-                asm.expire(now)
+                asm.expire(now, idle=msg is None)
                 self._publish(asm, watch, now)
 
     def _deliver(self, sink: SampleSink, sample: Sample) -> None:

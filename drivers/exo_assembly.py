@@ -60,6 +60,8 @@ class Assembler:
         self._angles = calibration.angles
         self._period_ns = 1e9 / rate_hz
         self._timeout_ns = round(timeout_s * 1e9)
+        self._timeout_periods = max(1, round(timeout_s * rate_hz))
+        self.newest_answered = -1  # newest seq any node has answered
         self._own_sync = own_sync
         self._pending: dict[int, _Pending] = {}
         self._head: int | None = None  # newest seq known
@@ -103,6 +105,7 @@ class Assembler:
             self.stats["unexpected_node_pdos"] += 1
             return []
         self._node_seq[node] = seq
+        self.newest_answered = max(self.newest_answered, seq)
         p = self._pending.get(seq)
         if p is None:  # first answer for a period whose SYNC we did not see
             p = self._pending[seq] = _Pending(now, None)
@@ -126,11 +129,18 @@ class Assembler:
         reading = ExoReading(angles=self._angles(counts), counts=counts, sync_counter=data[0])
         return [Sample(self._stream, seq, p.sync_ns, now, reading)]
 
-    def expire(self, now: int) -> None:
-        """Drop periods still incomplete `timeout_s` after they began."""
+    def expire(self, now: int, idle: bool = True) -> None:
+        """Drop periods that can no longer complete.
+
+        A period is given up once the nodes that do answer have moved `timeout_s` worth of
+        periods past it. Only when nothing is waiting to be read (`idle`) does the wall clock
+        count too: a reader that was starved must not drop answers still in its buffer.
+        """
         while self._pending:
             seq = min(self._pending)
-            if now - self._pending[seq].start_ns <= self._timeout_ns:
+            behind = self.newest_answered - seq > self._timeout_periods
+            stale = idle and now - self._pending[seq].start_ns > self._timeout_ns
+            if not (behind or stale):
                 return
             self._drop_below(seq + 1)
 

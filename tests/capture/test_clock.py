@@ -92,3 +92,29 @@ def test_clock_under_heavy_load_degrades_gracefully() -> None:
     est = run(CaptureClock(ClockConfig(latency_ns=300_000)), dev, arr)
     err_ms = np.abs(est - true)[5000:] / 1e6
     assert np.percentile(err_ms, 99) < 0.5
+
+
+def test_seconds_late_samples_neither_reset_nor_drag_the_fit() -> None:
+    """A starved host: a burst of samples arrives 1-4 s late; the fit must not move."""
+    true, dev, arr = simulate(30, 500, 100.0, jitter_mean_us=1000, seed=5)
+    arr[6000:6400] += 4_000_000_000 - np.arange(400) * 2_000_000  # catching up over 0.8 s
+    arr = np.maximum.accumulate(arr)
+    clock = CaptureClock(ClockConfig(latency_ns=300_000))
+    est = run(clock, dev, arr)
+    assert clock.resets == 0
+    err_us = np.abs(est - true)[2500:] / 1e3
+    assert np.percentile(err_us, 99) < 100
+
+
+def test_a_clock_that_steps_back_while_counting_on_is_relearned() -> None:
+    """A board rebooted for 3 s and carried its counter on from where it was."""
+    true, dev, arr = simulate(30, 500, 100.0, jitter_mean_us=1000, seed=6)
+    keep = np.ones(len(true), bool)
+    keep[5000:6500] = False  # nothing arrives while it reboots
+    dev2 = dev.copy()
+    dev2[6500:] -= dev[6500] - dev[4999] - 2_000_000  # its device time resumes +2 ms later
+    clock = CaptureClock(ClockConfig(latency_ns=300_000))
+    est = run(clock, dev2[keep], arr[keep])
+    assert clock.resets == 1
+    err_us = np.abs(est - true[keep])[5000 + 3000 :] / 1e3  # 2 s to notice, 4 s to relearn
+    assert np.percentile(err_us, 99) < 200

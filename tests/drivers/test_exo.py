@@ -456,3 +456,31 @@ def test_slcan_adapter_unplugged_and_replugged(tmp_path: Path) -> None:
     # The new adapter counts periods from its first SYNC: same values, seq offset by k * 240.
     offset = log_offset(after, log)
     assert offset % 240 == 0 and offset > 0
+
+
+def test_a_starved_reader_keeps_answers_waiting_in_its_buffer() -> None:
+    """The reader wakes 200 ms late: periods whose answers are queued must still complete."""
+    asm = Assembler("exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True)
+    period = round(1e9 / RATE)
+    for seq in range(100):
+        asm.on_sync(seq, seq * period)
+    late = 100 * period + 200_000_000  # everything below is read only now
+    got = []
+    for seq in range(100):
+        for node in range(1, 7):
+            got += asm.on_pdo(node, pack_pdo(seq % 240 + 1, [seq % 16384] * 4), late)
+        asm.expire(late, idle=False)  # frames still waiting: the clock must not drop them
+    assert [s.seq for s in got] == list(range(100))
+    assert asm.dropped == 0
+
+
+def test_a_silent_node_still_expires_while_the_others_stream() -> None:
+    asm = Assembler("exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True)
+    period = round(1e9 / RATE)
+    for seq in range(200):
+        asm.on_sync(seq, seq * period)
+        for node in range(1, 6):  # node 6 is silent
+            asm.on_pdo(node, pack_pdo(seq % 240 + 1, [0] * 4), seq * period + 100_000)
+        asm.expire(seq * period + 100_000, idle=False)
+    # periods more than 50 ms (25 periods) behind the newest answer are given up
+    assert 200 - 26 <= asm.dropped <= 200 - 24
