@@ -22,9 +22,11 @@ from typing import Any
 
 from capture.clock import CaptureClock, ClockConfig
 from capture.episode import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
-from capture.schema import DeviceHealth, Diagnostics, KeyValue, set_time
+from capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
+from capture.retarget import messages as retarget_messages
+from capture.schema import DeviceHealth, Diagnostics, KeyValue, PosesInFrame, SharpaJoints, set_time
 from capture.topics import DIAGNOSTICS, MessageBuilder
-from drivers.base import Device, Health, Sample, TrackerPose
+from drivers.base import Device, ExoReading, Health, Sample, TrackerPose
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +91,10 @@ class Recorder:
         latency_ns: dict[str, int] | None = None,
         file_config: EpisodeFileConfig | None = None,
         on_sample: Callable[[Sample, int], None] | None = None,
+        retargeter: OnlineRetargeter | None = None,
     ) -> None:
         self.devices = devices
+        self.retargeter = retargeter  # exo -> Sharpa joints, written as derived channels
         self.builder = builder
         self.file_config = file_config or EpisodeFileConfig()
         self._latency = latency_ns or {}
@@ -137,6 +141,8 @@ class Recorder:
             self._queue.put(None)
             self._thread.join(timeout=10)
             self._thread = None
+        if self.retargeter is not None:
+            self.retargeter.close()
         return summary
 
     def sink(self, sample: Sample) -> None:
@@ -158,6 +164,9 @@ class Recorder:
         writer.add_metadata("uvta.clock", self.clock_metadata())
         for name, data, media_type in attachments:
             writer.add_attachment(name, data, media_type, now)
+        if self.retargeter is not None:  # derived channels, marked as such
+            writer.channel(FINGERTIPS, PosesInFrame, DERIVED_METADATA)
+            writer.channel(SHARPA_JOINTS, SharpaJoints, DERIVED_METADATA)
         health = {d.stream: d.health() for d in self.devices}
         with self._lock:
             self._episode = _Open(writer=writer, start_ns=now, health_at_start=health)
@@ -292,6 +301,8 @@ class Recorder:
                 self.backlog_peak = max(self.backlog_peak, self._queue.qsize())
             now = time.monotonic_ns()
             ep = self._episode
+            if self.retargeter is not None:
+                self._write_retargeted(ep)
             if ep is not None and not ep.error:
                 try:
                     if now >= next_diag:
@@ -309,6 +320,12 @@ class Recorder:
         if self._on_sample is not None:
             self._on_sample(sample, capture)
         ep = self._episode
+        if (
+            self.retargeter is not None
+            and ep is not None
+            and isinstance(sample.payload, ExoReading)
+        ):
+            self.retargeter.submit(sample, capture)
         if ep is None or ep.error:
             if isinstance(sample.payload, TrackerPose):  # keep the /tf state current
                 for _ in self.builder.build(sample, capture):
@@ -325,6 +342,19 @@ class Recorder:
         st.samples += 1
         st.first_ns = capture if st.first_ns is None else st.first_ns
         st.last_ns = capture
+
+    def _write_retargeted(self, ep: _Open | None) -> None:
+        results = self.retargeter.drain()  # type: ignore[union-attr]
+        if ep is None or ep.error or not results:
+            return
+        names = self.retargeter.joint_names  # type: ignore[union-attr]
+        log_time = self._last_arrival + self.epoch_offset_ns
+        try:
+            for r in results:
+                for topic, msg in retarget_messages(r, names):
+                    ep.writer.write(topic, msg, log_time, r.capture_ns)
+        except EpisodeWriteError as e:
+            self._fail(ep, e)
 
     def _sample_failed(self, sample: Sample, e: Exception) -> None:
         self.sample_errors += 1

@@ -54,6 +54,7 @@ class OnlineRetargeter:
         self.skipped = 0  # samples replaced by a newer one before the worker got to them
         self.solved = 0
         self.cpu_s = 0.0
+        self.joint_names: tuple[str, ...] = tuple(ik.joint_names)
         self._thread = threading.Thread(target=self._run, name="retarget", daemon=True)
         self._thread.start()
 

@@ -102,13 +102,21 @@ class RigSession:
         calibration: RigCalibration | None,
         file_config: EpisodeFileConfig | None = None,
         on_sample: Callable[..., None] | None = None,
+        retarget: bool = True,
     ) -> Recorder:
-        """A recorder over these devices, placing the wrist and camera by `calibration`."""
+        """A recorder over these devices, placing the wrist and camera by `calibration`;
+        with `retarget` (and an exoskeleton) it also writes the retargeted hand."""
         if calibration is None:
             builder = MessageBuilder(np.eye(4), np.eye(4))  # uncalibrated: raw frames
         else:
             builder = MessageBuilder(calibration.wrist_T_tracker, calibration.wrist_T_camera)
-        return Recorder(self.devices, builder, self.latency_ns, file_config, on_sample)
+        retargeter = None
+        if retarget and any(d.stream == "exo" for d in self.devices):
+            from capture.retarget import OnlineRetargeter
+            from ik import SharpaIK, load_exo
+
+            retargeter = OnlineRetargeter(load_exo(), SharpaIK())
+        return Recorder(self.devices, builder, self.latency_ns, file_config, on_sample, retargeter)
 
     def metadata(
         self,

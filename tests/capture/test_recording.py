@@ -249,6 +249,17 @@ def test_every_topic_reads_back_with_its_schema(clean: Recorded) -> None:
     assert names == {"fsr", "exo", "camera/wrist", "tracker"}
 
 
+def test_retargeted_hand_is_written_as_derived_channels(clean: Recorded) -> None:
+    ep = clean.episode
+    assert ep.schemas.get("/hand/fingertips") == "foxglove.PosesInFrame"
+    assert ep.schemas.get("/hand/sharpa/joints") == "uvta.SharpaJoints"
+    joints = ep.messages("/hand/sharpa/joints")
+    assert len(joints) >= 60 * (EPISODE_S - 1)  # at least 60 Hz
+    exo_seqs = {m.seq for m in ep.messages(EXO)}
+    assert all(m.source_seq in exo_seqs and len(m.positions) == 22 for m in joints)
+    assert sum(m.success for m in joints) >= 0.95 * len(joints)
+
+
 def test_session_calibration_and_summary_metadata(clean: Recorded) -> None:
     meta = clean.episode.metadata
     session = meta["uvta.session"]
