@@ -21,7 +21,7 @@ FORMAT_VERSION = 1
 
 
 class CalibrationError(ValueError):
-    """A calibration file problem, one line: which file, what is wrong, what to do."""
+    """A calibration problem for the user, one line: which input, what is wrong, what to do."""
 
 
 def _software_version() -> str:
@@ -124,6 +124,70 @@ class RigCalibration:
         if not isinstance(doc, dict):
             raise CalibrationError(f"{path}: not a calibration document (expected an object)")
         return cls.from_dict(doc, str(path))
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def load_document(path: Path) -> dict[str, Any]:
+    """The calibration document at `path` as a dict, or a new empty one if there is none.
+
+    Unlike `RigCalibration.load` this accepts a file that has some sections but not yet the
+    extrinsics, so the calibrations can be run in any order.
+    """
+    path = Path(path)
+    if not path.exists():
+        return {
+            "format_version": FORMAT_VERSION,
+            "rig_name": path.stem,
+            "sections": {},
+            "inputs": {},
+        }
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise CalibrationError(f"{path}: cannot read the calibration ({e})") from None
+    if not isinstance(doc, dict):
+        raise CalibrationError(f"{path}: not a calibration document (expected an object)")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise CalibrationError(
+            f"{path}: format_version {doc.get('format_version')!r} is not {FORMAT_VERSION}; "
+            "move it aside and re-run uvta-calibrate"
+        )
+    return doc
+
+
+def update_section(
+    path: Path,
+    section: str,
+    result: dict[str, Any],
+    input_id: str,
+    transforms: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """Replace one section of the rig's calibration file, keep the others, and save it.
+
+    The section is stamped with the date and tool version; `transforms` (wrist_T_tracker,
+    wrist_T_camera) go to the top level where capture reads them. Returns the document.
+    """
+    path = Path(path)
+    doc = load_document(path)
+    now, version = _now(), _software_version()
+    doc.setdefault("sections", {})[section] = {**result, "date": now, "tool_version": version}
+    doc.setdefault("inputs", {})[section] = input_id
+    for key, value in (transforms or {}).items():
+        doc[key] = _rigid(key, value, str(path)).tolist()
+    doc["created"], doc["software_version"] = now, version
+    doc.pop("calibration_id", None)
+    if "wrist_T_tracker" in doc and "wrist_T_camera" in doc:
+        doc = RigCalibration.from_dict(doc, str(path)).to_dict()
+    else:  # not usable by capture yet, but still named by its content
+        text = json.dumps(doc, sort_keys=True, indent=1)
+        doc["calibration_id"] = hashlib.sha256(text.encode()).hexdigest()[:16]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, sort_keys=True, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return doc
 
 
 def simulated_calibration() -> RigCalibration:

@@ -1,0 +1,282 @@
+"""`uvta-calibrate`: the calibrations a lab runs when it sets up a rig.
+
+Every subcommand updates its own section of the rig's calibration file (`--rig-calibration`,
+JSON) and keeps the others; `uvta-capture --calibration FILE` embeds that file in episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
+from calibration.devices import exo_command, fsr_command
+from calibration.extrinsics import HandEyeConfig, load_transform, wrist_transforms
+from calibration.intrinsics import CELL_NAMES, IntrinsicsConfig, load_intrinsics
+from calibration.pairing import PairingConfig
+from calibration.pipeline import run_extrinsics, run_intrinsics
+from calibration.store import CalibrationError, update_section
+
+DEFAULT_FILE = Path("rig-calibration.json")
+
+
+def _board_args(p: argparse.ArgumentParser) -> None:
+    b = BoardSpec()
+    g = p.add_argument_group("board (as printed)")
+    g.add_argument(
+        "--squares-x", type=int, default=b.squares_x, help=f"squares across ({b.squares_x})"
+    )
+    g.add_argument(
+        "--squares-y", type=int, default=b.squares_y, help=f"squares down ({b.squares_y})"
+    )
+    g.add_argument("--square", type=float, default=b.square, help=f"square side, m ({b.square})")
+    g.add_argument("--marker", type=float, default=b.marker, help=f"marker side, m ({b.marker})")
+    g.add_argument("--dictionary", default=b.dictionary, help=f"ArUco dictionary ({b.dictionary})")
+    g.add_argument(
+        "--min-corners-fraction",
+        type=float,
+        default=0.4,
+        help="views with fewer of the board's corners are partial (0.4)",
+    )
+    g.add_argument(
+        "--max-edge-width",
+        type=float,
+        default=2.5,
+        help="views with wider (blurred) edges are rejected, px (2.5)",
+    )
+
+
+def _detector(args: argparse.Namespace) -> BoardDetector:
+    spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)
+    cfg = DetectionConfig(args.min_corners_fraction, max_edge_width_px=args.max_edge_width)
+    return BoardDetector(spec, cfg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of uvta-calibrate."""
+    p = argparse.ArgumentParser(
+        prog="uvta-calibrate",
+        description="Calibrate the glove rig: wrist camera intrinsics, camera/tracker "
+        "extrinsics, exoskeleton encoders and FSR taxels. Results go to one calibration file "
+        "per rig; each subcommand replaces its own section.",
+    )
+    p.add_argument(
+        "--rig-calibration",
+        type=Path,
+        default=DEFAULT_FILE,
+        help=f"the rig's calibration file to update ({DEFAULT_FILE})",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)  # --rig-calibration after the command too
+    common.add_argument(
+        "--rig-calibration",
+        type=Path,
+        default=argparse.SUPPRESS,
+        help="the rig's calibration file to update",
+    )
+
+    s = sub.add_parser("intrinsics", parents=[common], help="fisheye intrinsics from ChArUco views")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", type=Path, help="folder of PNG/JPEG views of the board")
+    src.add_argument("--episode", type=Path, help="a recorded episode (.mcap) of the board")
+    _board_args(s)
+    s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    s.add_argument("--max-rms", type=float, default=1.0, help="refuse a worse fit, px (1.0)")
+    s.add_argument("--force", action="store_true", help="store the result even above --max-rms")
+    s.add_argument("--focal-guess", type=float, help="rough focal length, px (default: searched)")
+    s.add_argument("--max-views", type=int, default=40, help="views used at most (40)")
+
+    s = sub.add_parser(
+        "extrinsics", parents=[common], help="camera-to-tracker and the wrist frame (hand-eye)"
+    )
+    s.add_argument(
+        "--episode",
+        type=Path,
+        required=True,
+        help="episode: board fixed on the table, wrist moving around it",
+    )
+    s.add_argument(
+        "--robot-camera-to-ee",
+        type=Path,
+        required=True,
+        help="JSON/TOML with the robot's 4x4 ee_T_camera: its camera's optical frame "
+        "(OpenCV: x right, y down, z forward) in its end-effector frame, m",
+    )
+    s.add_argument(
+        "--intrinsics",
+        type=Path,
+        help="intrinsics JSON (default: the rig calibration's intrinsics)",
+    )
+    _board_args(s)
+    s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    s.add_argument("--max-views", type=int, default=80, help="views used at most (80)")
+    s.add_argument("--max-gap", type=float, default=0.05, help="tracker gap allowed, s (0.05)")
+    s.add_argument("--max-speed", type=float, default=0.05, help="wrist speed allowed, m/s (0.05)")
+    s.add_argument(
+        "--max-rate", type=float, default=10.0, help="wrist turn rate allowed, deg/s (10)"
+    )
+    s.add_argument(
+        "--max-residual", type=float, default=5.0, help="refuse a worse rms pose residual, mm (5)"
+    )
+    s.add_argument(
+        "--force", action="store_true", help="store the result even above --max-residual"
+    )
+
+    for name, what in (
+        ("exo", "exoskeleton encoder zeros and directions from reference poses"),
+        ("fsr", "FSR rest levels and a gain check with a known weight"),
+    ):
+        s = sub.add_parser(name, parents=[common], help=what)
+        src = s.add_mutually_exclusive_group(required=True)
+        src.add_argument("--episode", type=Path, help="read the stream of a recorded episode")
+        src.add_argument("--rig", type=Path, help="rig TOML: read the live device it names")
+        s.add_argument(
+            "--at",
+            action="append",
+            default=[],
+            metavar="STEP=START[:END]",
+            help="with --episode: seconds into the stream where a step is held",
+        )
+        s.add_argument("--seconds", type=float, default=2.0, help="recording per step, s (2)")
+        if name == "exo":
+            s.add_argument("--poses", default="flat,fist,spread,thumb_in", help="poses to hold")
+            s.add_argument("--exo-toml", type=Path, help="also write the driver's exo TOML here")
+            s.add_argument(
+                "--max-motion",
+                type=float,
+                default=2.0,
+                help="joint spread allowed while holding a pose, deg (2)",
+            )
+        else:
+            s.add_argument("--load-grams", type=float, default=200.0, help="the weight, g (200)")
+            s.add_argument(
+                "--fingers", default="thumb,index,middle,ring,little", help="pads to load in turn"
+            )
+    return p
+
+
+def _print_intrinsics(res: Any) -> None:
+    K, D = res.K, res.D
+    print(f"fisheye intrinsics from {res.views_used} views: rms {res.rms_px:.3f} px")
+    print(
+        f"  fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}  "
+        f"D [{', '.join(f'{d:.5f}' for d in D)}]"
+    )
+    reasons: dict[str, int] = {}
+    for r in res.rejected:
+        key = r["reason"].split(":")[0]
+        reasons[key] = reasons.get(key, 0) + 1
+    if reasons:
+        print("  rejected: " + ", ".join(f"{k} {v}" for k, v in reasons.items()))
+    print("  corners per image region:")
+    for names, row in zip(CELL_NAMES, res.coverage, strict=True):
+        print("   " + "".join(f"{n:>14} {int(c):4d}" for n, c in zip(names, row, strict=True)))
+
+
+def _intrinsics(args: argparse.Namespace) -> int:
+    cfg = IntrinsicsConfig(max_rms_px=args.max_rms, focal_guess_px=args.focal_guess)
+    res, input_id = run_intrinsics(_detector(args), args.images, args.episode, cfg, args.max_views)
+    _print_intrinsics(res)
+    for w in res.warnings:
+        print(f"WARNING: {w}", file=sys.stderr)
+    if res.rms_px > args.max_rms and not args.force:
+        raise CalibrationError(
+            f"rms {res.rms_px:.2f} px is above --max-rms {args.max_rms}: check the board flags "
+            "and the worst views (--out lists them), or pass --force; nothing written"
+        )
+    doc = {**res.to_dict(), "board": _detector(args).spec.to_dict()}
+    _finish(args, "intrinsics", doc, input_id)
+    return 0
+
+
+def _extrinsics(args: argparse.Namespace) -> int:
+    ee_T_camera = load_transform(args.robot_camera_to_ee)
+    K, D, size = load_intrinsics(args.intrinsics or args.rig_calibration)
+    pairing = PairingConfig(args.max_gap, args.max_speed, args.max_rate)
+    run = run_extrinsics(
+        _detector(args), args.episode, K, D, size, pairing, HandEyeConfig(), args.max_views
+    )
+    res = run.result
+    d = res.to_dict()
+    print(
+        f"hand-eye from {d['views_used']} views of {run.frames} frames "
+        f"(rejected: {', '.join(f'{k} {v}' for k, v in run.rejected.most_common()) or 'none'})"
+    )
+    print(
+        f"  pose residual rms {d['residual_mm']['rms']:.2f} mm (max {d['residual_mm']['max']:.2f})"
+        f", {d['residual_deg']['rms']:.3f} deg (max {d['residual_deg']['max']:.3f}); "
+        f"reprojection rms {d['reprojection_px']['rms']:.2f} px"
+    )
+    print("  cross-checks (difference from the refined solution):")
+    for name, c in res.cross_checks.items():
+        print(f"    {name:36s} {c['rotation_deg']:7.3f} deg {c['translation_mm']:7.2f} mm")
+    for w in res.warnings:
+        print(f"WARNING: {w}", file=sys.stderr)
+    if d["residual_mm"]["rms"] > args.max_residual and not args.force:
+        raise CalibrationError(
+            f"pose residual rms {d['residual_mm']['rms']:.1f} mm is above --max-residual "
+            f"{args.max_residual}: check the intrinsics and the board flags, or pass --force; "
+            "nothing written"
+        )
+    wrist_T_tracker, wrist_T_camera = wrist_transforms(res.tracker_T_camera, ee_T_camera)
+    d.update(
+        robot_ee_T_camera=ee_T_camera.tolist(),
+        wrist_T_tracker=wrist_T_tracker.tolist(),
+        reference_spread={"mm": run.reference_spread[0], "deg": run.reference_spread[1]},
+        board=_detector(args).spec.to_dict(),
+    )
+    transforms = {"wrist_T_tracker": wrist_T_tracker, "wrist_T_camera": wrist_T_camera}
+    input_id = f"{run.input_id}; robot {args.robot_camera_to_ee.name}"
+    _finish(args, "extrinsics", d, input_id, transforms)
+    return 0
+
+
+def _finish(
+    args: argparse.Namespace,
+    section: str,
+    result: dict[str, Any],
+    input_id: str,
+    transforms: dict[str, np.ndarray] | None = None,
+) -> None:
+    if getattr(args, "out", None):
+        args.out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+        print(f"wrote {args.out}")
+    doc = update_section(args.rig_calibration, section, result, input_id, transforms)
+    print(f"updated {args.rig_calibration} [{section}] (calibration id {doc['calibration_id']})")
+    if "wrist_T_tracker" not in doc:
+        print("  (run uvta-calibrate extrinsics too: capture needs the wrist transforms)")
+
+
+def _finish_for_devices(args: argparse.Namespace) -> Callable[..., None]:
+    return lambda section, result, input_id: _finish(args, section, result, input_id)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `uvta-calibrate`."""
+    args = build_parser().parse_args(argv)
+    commands: dict[str, Callable[[argparse.Namespace], int]] = {
+        "intrinsics": _intrinsics,
+        "extrinsics": _extrinsics,
+        "exo": lambda a: exo_command(a, _finish_for_devices(a)),
+        "fsr": lambda a: fsr_command(a, _finish_for_devices(a)),
+    }
+    from drivers.base import DeviceError
+
+    try:
+        return commands[args.command](args)
+    except (CalibrationError, DeviceError) as e:
+        print(f"uvta-calibrate {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"uvta-calibrate {args.command}: stopped; nothing written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Bad input: each mistake is one line on stderr that names the problem, and nothing is written."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.cli import main
+from calibration.sim_episode import SimEpisodeConfig, sim_episode
+from drivers.fisheye_render import FisheyeIntrinsics
+
+
+def one_line_error(capsys: pytest.CaptureFixture, args: list[str], rig: Path) -> str:
+    assert main(["--rig-calibration", str(rig), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert not rig.exists()
+    return err[0]
+
+
+def test_empty_folder(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "views").mkdir()
+    err = one_line_error(
+        capsys, ["intrinsics", "--images", str(tmp_path / "views")], tmp_path / "r.json"
+    )
+    assert "has no images" in err
+
+
+def test_images_without_a_board(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rng = np.random.default_rng(0)
+    (tmp_path / "views").mkdir()
+    for i in range(3):
+        img = cv2.GaussianBlur(rng.integers(0, 255, (480, 640), dtype=np.uint8), (0, 0), 3)
+        cv2.imwrite(str(tmp_path / "views" / f"table_{i}.png"), img)
+    err = one_line_error(
+        capsys, ["intrinsics", "--images", str(tmp_path / "views")], tmp_path / "r.json"
+    )
+    assert "no ChArUco board" in err and "3 images" in err
+
+
+def test_wrong_dictionary_names_the_right_one(
+    image_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    args = ["intrinsics", "--images", str(image_folder), "--dictionary", "DICT_6X6_250"]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "no DICT_6X6_250 markers" in err and "--dictionary DICT_4X4_50" in err
+
+
+def test_unknown_dictionary_name(
+    image_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    args = ["intrinsics", "--images", str(image_folder), "--dictionary", "DICT_5X5_1000000"]
+    assert "not an OpenCV ArUco dictionary" in one_line_error(capsys, args, tmp_path / "r.json")
+
+
+def test_episode_without_tracker_poses(
+    tmp_path: Path, capsys: pytest.CaptureFixture, robot_file: Path
+) -> None:
+    path = tmp_path / "no_trackers.mcap"
+    sim_episode(path, SimEpisodeConfig(viewpoints=2, trackers=False, lost_viewpoint=None))
+    lens = FisheyeIntrinsics.default()
+    intr = tmp_path / "intrinsics.json"
+    intr.write_text(
+        json.dumps({"K": lens.K.tolist(), "D": lens.D.tolist(), "image_size": [640, 480]})
+    )
+    args = [
+        "extrinsics",
+        "--episode",
+        str(path),
+        "--robot-camera-to-ee",
+        str(robot_file),
+        "--intrinsics",
+        str(intr),
+    ]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "no reference tracker poses (/tracker/reference/pose)" in err
+
+
+def test_extrinsics_before_intrinsics(
+    episode: tuple, robot_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    args = ["extrinsics", "--episode", str(episode[0]), "--robot-camera-to-ee", str(robot_file)]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "no camera intrinsics" in err and "uvta-calibrate intrinsics" in err
+
+
+@pytest.mark.parametrize(
+    "content, words", [(None, "no such file"), (b"not mcap", "not a readable MCAP")]
+)
+def test_missing_or_broken_episode(
+    tmp_path: Path, capsys: pytest.CaptureFixture, content: bytes | None, words: str
+) -> None:
+    path = tmp_path / "episode.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    assert words in one_line_error(
+        capsys, ["intrinsics", "--episode", str(path)], tmp_path / "r.json"
+    )

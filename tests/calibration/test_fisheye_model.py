@@ -1,0 +1,53 @@
+"""The numpy Kannala-Brandt model against OpenCV's, and the fisheye solve on exact points."""
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration import fisheye
+from calibration.charuco import BoardSpec
+from calibration.intrinsics import IntrinsicsConfig, calibrate
+from calibration.sim import exact_detections, sample_poses
+from drivers.fisheye_render import FisheyeIntrinsics
+
+LENS = FisheyeIntrinsics.default()
+
+
+def test_projection_matches_opencv_in_front_of_the_lens() -> None:
+    rng = np.random.default_rng(1)
+    theta = rng.uniform(0.0, np.deg2rad(85.0), 500)
+    phi = rng.uniform(0, 2 * np.pi, 500)
+    dist = rng.uniform(0.05, 2.0, 500)
+    pts = dist[:, None] * np.stack(
+        [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=1
+    )
+    ours = fisheye.project(pts, LENS.K, LENS.D)
+    theirs, _ = cv2.fisheye.projectPoints(
+        pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), LENS.K, LENS.D
+    )
+    assert np.abs(ours - theirs.reshape(-1, 2)).max() < 1e-9
+
+
+def test_rays_invert_the_projection_beyond_90_degrees() -> None:
+    # The lens sees ~95 degrees off the axis at the top and bottom of the image: rays there
+    # point backwards (z < 0), which OpenCV's x/z undistortion cannot express.
+    theta = np.deg2rad(np.array([0.0, 30.0, 60.0, 89.0, 93.0, 95.0]))
+    dirs = np.stack([np.sin(theta) * 0.6, np.sin(theta) * 0.8, np.cos(theta)], axis=1)
+    px = fisheye.project(dirs, LENS.K, LENS.D)
+    back = fisheye.rays(px, LENS.K, LENS.D)
+    assert np.abs(back - dirs).max() < 1e-9
+    assert back[-1, 2] < 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_the_lens_from_points_with_0_3_px_noise(seed: int) -> None:
+    spec = BoardSpec()
+    views = exact_detections(sample_poses(spec, LENS, 36, seed), LENS, spec, 0.3, seed)
+    res = calibrate(views, IntrinsicsConfig())
+    K = LENS.K
+    assert abs(res.K[0, 0] / K[0, 0] - 1) < 0.005
+    assert abs(res.K[1, 1] / K[1, 1] - 1) < 0.005
+    assert abs(res.K[0, 2] - K[0, 2]) < 1.0 and abs(res.K[1, 2] - K[1, 2]) < 1.0
+    # 0.3 px per axis is 0.42 px per corner; the fit leaves a little less
+    assert 0.3 < res.rms_px < 0.5
+    assert res.views_used == len(views) >= 30

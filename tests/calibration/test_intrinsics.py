@@ -1,0 +1,141 @@
+"""uvta-calibrate intrinsics on rendered ChArUco views: a folder of files and an episode."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.charuco import BoardDetector, BoardSpec
+from calibration.cli import main
+from calibration.intrinsics import IntrinsicsConfig, calibrate, coverage_grid
+from calibration.sim import BoardRenderer, SimViews
+from calibration.sim_episode import SimEpisodeTruth
+from calibration.store import load_document
+from drivers.fisheye_render import FisheyeIntrinsics
+
+LENS = FisheyeIntrinsics.default()
+
+
+def assert_lens(K: np.ndarray) -> None:
+    assert abs(K[0, 0] / LENS.K[0, 0] - 1) < 0.005, K
+    assert abs(K[1, 1] / LENS.K[1, 1] - 1) < 0.005, K
+    assert abs(K[0, 2] - LENS.K[0, 2]) < 1.0 and abs(K[1, 2] - LENS.K[1, 2]) < 1.0, K
+
+
+@pytest.fixture(scope="module")
+def folder_run(image_folder: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    work = tmp_path_factory.mktemp("intrinsics")
+    out, rig = work / "intrinsics.json", work / "rig.json"
+    rc = main(
+        [
+            "--rig-calibration",
+            str(rig),
+            "intrinsics",
+            "--images",
+            str(image_folder),
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    return {"out": json.loads(out.read_text()), "rig": load_document(rig)}
+
+
+def test_folder_of_png_and_jpeg_recovers_the_lens(folder_run: dict) -> None:
+    doc = folder_run["out"]
+    assert_lens(np.array(doc["K"]))
+    assert len(doc["D"]) == 4 and doc["image_size"] == [640, 480]
+    assert doc["rms_px"] < 0.5
+    assert doc["views_used"] == len(doc["per_view"]) >= 15
+    assert all(v["rms_px"] < 0.5 and v["corners"] >= 10 for v in doc["per_view"])
+
+
+def test_blurred_and_partial_views_are_rejected(folder_run: dict, sim_views: SimViews) -> None:
+    rejected = {r["view"].rsplit(".", 1)[0]: r["reason"] for r in folder_run["out"]["rejected"]}
+    bad = [n for n, k in zip(sim_views.names, sim_views.kind, strict=True) if k != "good"]
+    assert set(bad) <= set(rejected)
+    assert any(r.startswith("blurred") for r in rejected.values())
+    used = {v["view"].rsplit(".", 1)[0] for v in folder_run["out"]["per_view"]}
+    assert not used & set(bad)
+
+
+def test_result_lands_in_the_rig_calibration_file(folder_run: dict) -> None:
+    rig = folder_run["rig"]
+    section = rig["sections"]["intrinsics"]
+    assert section["K"] == folder_run["out"]["K"]
+    assert section["date"] and section["tool_version"]
+    assert "sha256:" in rig["inputs"]["intrinsics"]
+
+
+def test_detected_corners_are_within_a_fraction_of_a_pixel(sim_views: SimViews) -> None:
+    spec = BoardSpec()
+    detector, renderer = BoardDetector(spec), BoardRenderer(spec, LENS)
+    errors = []
+    for img, pose, kind in zip(
+        sim_views.images, sim_views.camera_T_board, sim_views.kind, strict=True
+    ):
+        if kind != "good":
+            continue
+        det = detector.detect(img)
+        ids, px = renderer.true_corners(pose)
+        truth = dict(zip(ids.tolist(), px, strict=True))
+        errors += [
+            np.linalg.norm(p - truth[i]) for i, p in zip(det.ids, det.image_points, strict=True)
+        ]
+    assert 0.03 < np.sqrt(np.mean(np.square(errors))) < 0.3
+
+
+def test_poor_coverage_is_named_by_region(sim_views: SimViews) -> None:
+    detector = BoardDetector(BoardSpec())
+    dets = [
+        detector.detect(img, n) for img, n in zip(sim_views.images, sim_views.names, strict=True)
+    ]
+    right = [d for d in dets if d.usable and np.median(d.image_points[:, 0]) > 300]
+    res = calibrate(right, IntrinsicsConfig(min_views=4))
+    assert res.coverage[:, 0].sum() < coverage_grid(right, (640, 480)).sum() * 0.02 + 4
+    assert any("left" in w for w in res.warnings), res.warnings
+
+
+def test_rms_above_the_threshold_is_refused_unless_forced(
+    image_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    rig = tmp_path / "rig.json"
+    args = [
+        "--rig-calibration",
+        str(rig),
+        "intrinsics",
+        "--images",
+        str(image_folder),
+        "--max-rms",
+        "0.01",
+    ]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "above --max-rms 0.01" in err[0]
+    assert not rig.exists()
+    assert main([*args, "--force"]) == 0
+    assert "intrinsics" in load_document(rig)["sections"]
+
+
+def test_episode_camera_stream_recovers_the_lens(
+    episode: tuple[Path, SimEpisodeTruth], tmp_path: Path
+) -> None:
+    path, _ = episode
+    out = tmp_path / "intrinsics.json"
+    rc = main(
+        [
+            "--rig-calibration",
+            str(tmp_path / "rig.json"),
+            "intrinsics",
+            "--episode",
+            str(path),
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert_lens(np.array(doc["K"]))
+    assert doc["rms_px"] < 0.5
+    assert any(r["reason"].startswith("repeat") for r in doc["rejected"])  # still frames
