@@ -24,7 +24,8 @@ class CalibrationError(ValueError):
     """A calibration problem for the user, one line: which input, what is wrong, what to do."""
 
 
-def _software_version() -> str:
+def software_version() -> str:
+    """The installed uvta version, stamped on calibration files and episodes."""
     try:
         from importlib.metadata import version
 
@@ -53,7 +54,7 @@ class RigCalibration:
     wrist_T_camera: np.ndarray  # camera optical frame in the wrist frame
     rig_name: str = "rig"
     created: str = ""  # ISO date-time of the newest result
-    software_version: str = field(default_factory=_software_version)
+    software_version: str = field(default_factory=software_version)
     sections: dict[str, Any] = field(default_factory=dict)  # intrinsics, exo, fsr results
     inputs: dict[str, str] = field(default_factory=dict)  # what each result was computed from
 
@@ -172,7 +173,7 @@ def update_section(
     """
     path = Path(path)
     doc = load_document(path)
-    now, version = _now(), _software_version()
+    now, version = _now(), software_version()
     doc.setdefault("sections", {})[section] = {**result, "date": now, "tool_version": version}
     doc.setdefault("inputs", {})[section] = input_id
     for key, value in (transforms or {}).items():

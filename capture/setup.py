@@ -21,22 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from calibration.store import RigCalibration, simulated_calibration
+from calibration.store import RigCalibration, simulated_calibration, software_version
 from capture.episode import EpisodeFileConfig
 from capture.recorder import Recorder
 from capture.rig import CameraSection, ExoSection, FsrSection, Rig, TrackersSection
 from capture.topics import MessageBuilder
 from drivers.base import Device, DeviceError
-
-
-def software_version() -> str:
-    """The installed uvta version."""
-    try:
-        from importlib.metadata import version
-
-        return version("uvta")
-    except Exception:  # running from a checkout without installing
-        return "0+unknown"
 
 
 @dataclass(frozen=True)
