@@ -11,7 +11,6 @@ import sys
 import threading
 import time
 import urllib.request
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,6 @@ from capture.rerun_log import (
     IMAGE,
     JOINTS,
     TAXELS,
-    TIMELINE,
     WRIST_ENTITY,
     Rates,
     blueprint,
@@ -149,21 +147,7 @@ def test_served_viewer_listens_on_localhost_only() -> None:
         server.close()
 
 
-def _rows(rrd: Path) -> tuple[Counter, dict[str, tuple[int, int]]]:
-    """Temporal rows per entity and their capture-time range, as Rerun reads the file."""
-    rows: Counter = Counter()
-    span: dict[str, tuple[int, int]] = {}
-    for chunk in rr.chunk.RrdReader(rrd).stream().to_chunks():
-        if chunk.is_static or TIMELINE not in chunk.timeline_names:
-            continue
-        rows[chunk.entity_path] += chunk.num_rows
-        t = chunk.to_record_batch().column(TIMELINE).cast("int64").to_numpy()
-        lo, hi = span.get(chunk.entity_path, (t.min(), t.max()))
-        span[chunk.entity_path] = (int(min(lo, t.min())), int(max(hi, t.max())))
-    return rows, span
-
-
-def test_live_rrd_has_decimated_entities(tmp_path: Path, samples: list[Sample]) -> None:
+def test_live_rrd_has_decimated_entities(tmp_path: Path, samples: list[Sample], rrd_rows) -> None:
     rrd = tmp_path / "live.rrd"
     rec = new_recording("live-test", "live test")
     rec.save(rrd, default_blueprint=blueprint(live=True))
@@ -173,7 +157,7 @@ def test_live_rrd_has_decimated_entities(tmp_path: Path, samples: list[Sample]) 
         live.on_sample(s, s.device_time_ns)  # capture time = device time here
     live.close()
     assert live.stats.dropped == 0 and live.stats.errors == 0
-    rows, span = _rows(rrd)
+    rows, span = rrd_rows(rrd)
     # Kept once 90% of the period has passed: 30 fps at 15 -> every 2nd frame; 1 kHz at 60 Hz
     # -> every 15th; 500 Hz at 60 -> every 8th; 250 Hz poses at 30 -> every 8th; the heat map
     # and the hand drawing at 30 Hz -> every 2nd of the kept FSR and exo samples.
@@ -208,7 +192,9 @@ def test_full_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the viewer's --save stream
-def test_live_url_streams_to_a_running_viewer(tmp_path: Path, samples: list[Sample]) -> None:
+def test_live_url_streams_to_a_running_viewer(
+    tmp_path: Path, samples: list[Sample], rrd_rows
+) -> None:
     rrd = tmp_path / "received.rrd"
     port = _free_port()
     viewer = _grpc_viewer(port, "--save", str(rrd))
@@ -222,7 +208,7 @@ def test_live_url_streams_to_a_running_viewer(tmp_path: Path, samples: list[Samp
     finally:
         viewer.terminate()
         viewer.wait(timeout=10)
-    rows, _ = _rows(rrd)
+    rows, _ = rrd_rows(rrd)
     for entity in (IMAGE, TAXELS, JOINTS, WRIST_ENTITY, HEATMAP, EXO_HAND):
         assert rows[f"/{entity}"] > 0, entity
 

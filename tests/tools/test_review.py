@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -26,7 +25,6 @@ from capture.rerun_log import (
     IMAGE,
     JOINTS,
     TAXELS,
-    TIMELINE,
     WRIST_ENTITY,
 )
 from capture.viewer import rerun_binary
@@ -51,20 +49,9 @@ def _episode(root: Path) -> Path:
     return path
 
 
-def _rrd(rrd: Path) -> tuple[Counter, dict[str, tuple[int, int]]]:
-    rows: Counter = Counter()
-    span: dict[str, tuple[int, int]] = {}
-    for chunk in rr.chunk.RrdReader(rrd).stream().to_chunks():
-        if chunk.is_static or TIMELINE not in chunk.timeline_names:
-            continue
-        rows[chunk.entity_path] += chunk.num_rows
-        t = chunk.to_record_batch().column(TIMELINE).cast("int64").to_numpy()
-        lo, hi = span.get(chunk.entity_path, (t.min(), t.max()))
-        span[chunk.entity_path] = (int(min(lo, t.min())), int(max(hi, t.max())))
-    return rows, span
-
-
-def test_save_writes_every_sample_on_the_capture_timeline(archive: Path, tmp_path: Path) -> None:
+def test_save_writes_every_sample_on_the_capture_timeline(
+    archive: Path, tmp_path: Path, rrd_rows
+) -> None:
     path = _episode(archive)
     rrd = tmp_path / "ep.rrd"
     assert review.main([str(path), "--save", str(rrd)]) == 0
@@ -72,7 +59,7 @@ def test_save_writes_every_sample_on_the_capture_timeline(archive: Path, tmp_pat
     times: dict[str, list[int]] = {}
     for m in ep.messages():
         times.setdefault(m.topic, []).append(m.publish_time_ns)
-    rows, span = _rrd(rrd)
+    rows, span = rrd_rows(rrd)
     for entity, topic in (
         (IMAGE, "/camera/wrist/image"),
         (TAXELS, "/tactile/fsr"),
