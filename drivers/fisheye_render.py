@@ -19,14 +19,18 @@ from drivers.scene import CUP_HEIGHT, CUP_RADIUS, WRIST_T_CAMERA, Scene, finger_
 
 # Colours, BGR. The glove is a saturated green nothing else in the scene uses, so a test (or a
 # segmentation check) can find it by hue.
-TABLE_BGR = (160, 190, 215)
-CHECKER_BGR = (120, 145, 170)
-CUP_BGR = (40, 40, 190)
-CUP_INSIDE_BGR = (25, 25, 110)
 CONTAINER_BGR = (170, 110, 40)
 CONTAINER_INSIDE_BGR = (110, 70, 25)
 GLOVE_BGR = (60, 200, 60)
 GLOVE_EDGE_BGR = (30, 120, 30)
+#: Hand colours (fill, edge) by `Scene.glove`: the two gloves of the paper's dataset, the
+#: green one, and the robot's grey hand.
+HAND_BGR = {
+    "green": (GLOVE_BGR, GLOVE_EDGE_BGR),
+    "black": ((38, 38, 42), (12, 12, 12)),
+    "white": ((228, 228, 225), (150, 150, 150)),
+    "robot": ((150, 145, 140), (70, 70, 75)),
+}
 
 CONTAINER_RADIUS = 0.07  # the target container is a bowl-like cylinder
 CONTAINER_HEIGHT = 0.06
@@ -133,13 +137,17 @@ class FisheyeRenderer:
     def render(self, t: float) -> np.ndarray:
         """The (height, width, 3) uint8 BGR image the wrist camera sees at time t."""
         img = self._background.copy()
+        cycle = self.scene.cycle(t)
         camera_t_world = np.linalg.inv(self.camera_pose(t))
-        self._draw_table(img, camera_t_world)
+        self._draw_table(img, camera_t_world, cycle.table_bgr)
+        cup_inside = tuple(int(c * 0.58) for c in cycle.cup_bgr)  # opaque: water never shows
+        container = np.eye(4)
+        container[:3, 3] = cycle.target
         items = [
-            self._cylinder_item(camera_t_world, self._container_pose(), CONTAINER_RADIUS,
+            self._cylinder_item(camera_t_world, container, CONTAINER_RADIUS,
                                 CONTAINER_HEIGHT, CONTAINER_BGR, CONTAINER_INSIDE_BGR),
             self._cylinder_item(camera_t_world, self.scene.cup_pose(t), CUP_RADIUS, CUP_HEIGHT,
-                                CUP_BGR, CUP_INSIDE_BGR),
+                                cycle.cup_bgr, cup_inside),
             *self._finger_items(t),
         ]  # fmt: skip
         for _, draw in sorted((it for it in items if it is not None), key=lambda it: -it[0]):
@@ -203,19 +211,17 @@ class FisheyeRenderer:
             k += n
         return out
 
-    def _draw_table(self, img: np.ndarray, camera_t_world: np.ndarray) -> None:
+    def _draw_table(
+        self, img: np.ndarray, camera_t_world: np.ndarray, colour: tuple[int, int, int]
+    ) -> None:
         table = self._polygons_px(self._to_camera(camera_t_world, self._table)[None])
         if not table:
             return  # looking away from the table
-        cv2.fillPoly(img, table, TABLE_BGR, cv2.LINE_AA, _SHIFT)
+        cv2.fillPoly(img, table, colour, cv2.LINE_AA, _SHIFT)
         squares = self._polygons_px(self._to_camera(camera_t_world, self._checkers))
         if squares:
-            cv2.fillPoly(img, squares, CHECKER_BGR, cv2.LINE_AA, _SHIFT)
-
-    def _container_pose(self) -> np.ndarray:
-        pose = np.eye(4)
-        pose[:3, 3] = self.scene.target
-        return pose
+            checker = tuple(int(c * 0.78) for c in colour)
+            cv2.fillPoly(img, squares, checker, cv2.LINE_AA, _SHIFT)
 
     def _cylinder_item(
         self,
@@ -269,15 +275,17 @@ class FisheyeRenderer:
             depth = float(np.linalg.norm(0.5 * (a + b)))
             # A gloved finger is ~18 mm thick: its image width shrinks with distance.
             thick = int(np.clip(0.018 * f_px / max(depth, 1e-3), 2, 60))
-            items.append((depth, self._phalanx_draw(seg, thick)))
+            items.append((depth, self._phalanx_draw(seg, thick, *HAND_BGR[self.scene.glove])))
         return items
 
     @staticmethod
-    def _phalanx_draw(seg: np.ndarray, thick: int) -> Draw:
+    def _phalanx_draw(
+        seg: np.ndarray, thick: int, fill: tuple[int, int, int], edge: tuple[int, int, int]
+    ) -> Draw:
         p, q = (int(seg[0, 0]), int(seg[0, 1])), (int(seg[1, 0]), int(seg[1, 1]))
 
         def draw(img: np.ndarray) -> None:
-            cv2.line(img, p, q, GLOVE_EDGE_BGR, thick + 2, cv2.LINE_8, _SHIFT)
-            cv2.line(img, p, q, GLOVE_BGR, thick, cv2.LINE_AA, _SHIFT)
+            cv2.line(img, p, q, edge, thick + 2, cv2.LINE_8, _SHIFT)
+            cv2.line(img, p, q, fill, thick, cv2.LINE_AA, _SHIFT)
 
         return draw

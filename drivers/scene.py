@@ -1,8 +1,9 @@
 """The scripted demonstration every emulator reads, so that all simulated streams agree.
 
 One `Scene` is a deterministic function of (seed, time): a right hand reaches for a cup on
-the table, closes on it, lifts it, pours into a second container, puts it back and lets go,
-once per cycle. It gives the wrist pose (trackers), the 22 Sharpa joints (encoders), the
+the table, closes on it, lifts it and feels its weight; a full cup is poured into a second
+container and put back, an empty one is set down again; then the hand lets go, once per
+cycle. It gives the wrist pose (trackers), the 22 Sharpa joints (encoders), the
 fingertip contact forces and ADC counts (FSR) and fingertip points plus object geometry (the
 camera renderer). Plausible, smooth and repeatable; not a physics engine.
 
@@ -80,7 +81,6 @@ _Q_FIST = np.concatenate(
 # Closure at which each finger touches the cup (little finger barely reaches it).
 _CONTACT_AT = np.array([0.42, 0.38, 0.36, 0.40, 0.55])
 _FULL_GRIP_N = np.array([7.0, 5.0, 5.5, 4.0, 2.0])  # contact force at full closure, N
-_LOAD_GRIP_N = 1.5  # extra grip while the cup is carried (its weight)
 # FSR region centres on the fingertip pad (u across, v along), in region units:
 # 0 distal-radial, 1 distal-ulnar, 2 proximal-radial, 3 proximal-ulnar.
 _REGION_GRID = np.array([[-0.5, 0.5], [0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
@@ -149,18 +149,60 @@ class SceneConfig:
     """What varies between simulated demonstrations."""
 
     seed: int = 0
-    cycle_s: float = 8.0  # one reach-grasp-pour-place-release cycle
+    cycle_s: float = 8.0  # one reach-grasp-(pour)-place-release cycle
+    # Robot demonstrations: the scene layout, objects and start pose are the same every time
+    # (only whether the cup is full varies); human ones vary them from cycle to cycle.
+    fixed_layout: bool = False
+    glove: str | None = None  # "green", "black", "white", "robot"; None: chosen by the seed
+    full: bool | None = None  # force every cup full (True) or empty (False); None: per cycle
+
+
+GLOVES = ("green", "black", "white")
+#: Object and background colours (BGR) a human demonstration's cycle draws from.
+CUP_COLOURS = ((40, 40, 190), (170, 60, 60), (60, 150, 200), (120, 60, 140))
+TABLE_COLOURS = ((160, 190, 215), (150, 160, 150), (200, 200, 200), (110, 140, 170))
+FULL_LOAD_N = 2.5  # extra grip needed to hold a full cup (its water); the task's hidden fact
+EMPTY_LOAD_N = 0.3  # the empty cup's own weight
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """One demonstration cycle: where the objects are, what they look like, whether the cup
+    holds water. Whether it is full is only felt (grip load), never seen: the cup is opaque."""
+
+    index: int
+    cup_home: np.ndarray
+    target: np.ndarray
+    pour_angle: float
+    full: bool
+    cup_bgr: tuple[int, int, int]
+    table_bgr: tuple[int, int, int]
+    p_times: list[float]
+    p_values: np.ndarray
+    c_times: list[float]
+    c_values: list[float]
+    a_times: list[float]
+    a_values: list[float]
+    release_at: float  # phase at which the hand starts opening
+    wrist_t_cup: np.ndarray
 
 
 class Scene:
-    """Deterministic demonstration: every query is a pure function of (seed, t seconds)."""
+    """Deterministic demonstration: every query is a pure function of (seed, t seconds).
+
+    The task is a liquid transfer in which touch carries what vision lacks: each cycle the
+    hand grasps an opaque cup, lifts it and holds it still for a moment; a full cup (felt as
+    the extra grip its weight needs) is carried to the container and poured, an empty one is
+    put back and let go. From the wrist camera the two look the same until the hand moves.
+    """
 
     def __init__(self, config: SceneConfig | None = None) -> None:
         self.config = config or SceneConfig()
-        rng = np.random.default_rng(self.config.seed)
-        self.cup_home = np.array([0.35, 0.0, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
-        self.target = np.array([0.35, 0.25, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
-        self.pour_angle = rng.uniform(1.5, 1.9)  # rad about the forearm axis
+        seed = self.config.seed
+        rng = np.random.default_rng(seed)
+        self._cup0 = np.array([0.35, 0.0, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
+        self._target0 = np.array([0.35, 0.25, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0]
+        self._pour0 = rng.uniform(1.5, 1.9)  # rad about the forearm axis
         self._contact_at = _CONTACT_AT + rng.uniform(-0.03, 0.03, 5)
         self._grip = _FULL_GRIP_N * rng.uniform(0.8, 1.2, 5)
         # Physiological tremor: a few slow sines per axis with seeded phases.
@@ -170,28 +212,80 @@ class Scene:
         # Contact centroid on each fingertip pad (u across, v along), in region units.
         self._centroid = rng.uniform(-0.15, 0.15, (5, 2))
         self._rest = rng.integers(40, 120, 20)
-        self._build_keyframes()
+        if self.config.fixed_layout:
+            self._cup0, self._target0 = np.array([0.35, 0.0, 0.0]), np.array([0.35, 0.25, 0.0])
+            self._pour0 = 1.7
+        self.glove = self.config.glove or ("robot" if self.config.fixed_layout
+                                           else GLOVES[seed % len(GLOVES)])  # fmt: skip
+        self._cycles: dict[int, Cycle] = {}
 
-    def _build_keyframes(self) -> None:
-        g = self.cup_home + _GRASP_OFFSET
-        t = self.target + _GRASP_OFFSET + np.array([0.0, -0.02, 0.12])
+    # -- cycles ------------------------------------------------------------------------------
+    def cycle(self, t: float) -> Cycle:
+        """The demonstration cycle that time `t` falls in (cached; built on first use)."""
+        k = int(t // self.config.cycle_s)
+        c = self._cycles.get(k)
+        if c is None:
+            c = self._cycles[k] = self._build_cycle(k)
+        return c
+
+    def _build_cycle(self, k: int) -> Cycle:
+        # Per-cycle draws come from their own stream so that every process (each emulator
+        # builds its own Scene) agrees on cycle k without replaying cycles 0..k-1.
+        rng = np.random.default_rng([self.config.seed, k, 7])
+        full = bool(rng.random() < 0.5) if self.config.full is None else self.config.full
+        if k == 0 and self.config.full is None:
+            full = True  # the first cycle of every run pours: a recognisable demonstration
+        if self.config.fixed_layout:
+            cup, target, pour = self._cup0, self._target0, self._pour0
+            cup_bgr, table_bgr = CUP_COLOURS[0], TABLE_COLOURS[0]
+        else:
+            cup = self._cup0 + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0] * (k > 0)
+            target = self._target0 + np.r_[rng.uniform(-0.03, 0.03, 2), 0.0] * (k > 0)
+            pour = self._pour0 + rng.uniform(-0.15, 0.15) * (k > 0)
+            cup_bgr = CUP_COLOURS[int(rng.integers(len(CUP_COLOURS))) if k else 0]
+            table_bgr = TABLE_COLOURS[int(rng.integers(len(TABLE_COLOURS))) if k else 0]
+        g = cup + _GRASP_OFFSET
         home = g + np.array([-0.15, -0.08, 0.10])
         pre = g + np.array([-0.04, -0.04, 0.02])
         lift = g + np.array([0.0, 0.0, 0.10])
-        # keyframes: reach, pre-grasp, grasp, (close), lift, carry, pour, back, return, place,
-        # (open), home
-        self._p_times = [0.0, 0.10, 0.16, 0.26, 0.36, 0.46, 0.60, 0.68, 0.78, 0.84, 0.90, 1.0]
-        self._p_values = np.array([home, pre, g, g, lift, t, t, t, lift, g, g, home])
-        self._c_times = [0.0, 0.17, 0.25, 0.84, 0.90, 1.0]
-        self._c_values = [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
-        self._a_times = [0.0, 0.47, 0.58, 0.67, 1.0]
-        self._a_values = [0.0, 0.0, 1.0, 0.0, 0.0]
+        # Shared opening: reach, pre-grasp, grasp, close, lift, hold still (the weighing).
+        p_times = [0.0, 0.10, 0.16, 0.26, 0.34, 0.42]
+        p_values = [home, pre, g, g, lift, lift]
+        if full:  # carry, pour, back, place, open, home
+            tp = target + _GRASP_OFFSET + np.array([0.0, -0.02, 0.12])
+            p_times += [0.52, 0.68, 0.76, 0.84, 0.90, 1.0]
+            p_values += [tp, tp, lift, g, g, home]
+            c_times, c_values = [0.0, 0.17, 0.25, 0.84, 0.90, 1.0], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+            a_times, a_values = [0.0, 0.52, 0.60, 0.68, 1.0], [0.0, 0.0, 1.0, 0.0, 0.0]
+            release = 0.84
+        else:  # put it back down, open, withdraw
+            p_times += [0.52, 0.58, 0.66, 1.0]
+            p_values += [g, g, pre, home]
+            c_times, c_values = [0.0, 0.17, 0.25, 0.52, 0.58, 1.0], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+            a_times, a_values = [0.0, 1.0], [0.0, 0.0]
+            release = 0.52
         grasp = np.eye(4)
         grasp[:3, :3] = _R_GRASP
         grasp[:3, 3] = g
-        cup = np.eye(4)
-        cup[:3, 3] = self.cup_home
-        self._wrist_t_cup = np.linalg.inv(grasp) @ cup
+        cup_t = np.eye(4)
+        cup_t[:3, 3] = cup
+        return Cycle(k, cup, target, float(pour), full, cup_bgr, table_bgr, p_times,
+                     np.array(p_values), c_times, c_values, a_times, a_values, release,
+                     np.linalg.inv(grasp) @ cup_t)  # fmt: skip
+
+    @property
+    def cup_home(self) -> np.ndarray:
+        """Where the first cycle's cup stands (world)."""
+        return self.cycle(0.0).cup_home
+
+    @property
+    def target(self) -> np.ndarray:
+        """Where the first cycle's container stands (world)."""
+        return self.cycle(0.0).target
+
+    def full(self, t: float) -> bool:
+        """Whether the cup of the cycle at time t holds water (felt, not seen)."""
+        return self.cycle(t).full
 
     def phase(self, t: float) -> float:
         """Where in the cycle time `t` falls, in [0, 1)."""
@@ -199,31 +293,34 @@ class Scene:
 
     def closure(self, t: float) -> float:
         """How far the hand is commanded to close: 0 open, 1 fully gripping."""
-        return float(_keyframes(self.phase(t), self._c_times, self._c_values))
+        c = self.cycle(t)
+        return float(_keyframes(self.phase(t), c.c_times, c.c_values))
 
     def carrying(self, t: float) -> bool:
-        """Whether the cup is off the table (held and lifted)."""
-        return self._carrying(self.phase(t))
+        """Whether the cup is held after the grasp closed (lifted, carried or set down)."""
+        return self._carrying(self.cycle(t), self.phase(t))
 
-    def _carrying(self, p: float) -> bool:
-        return 0.26 < p < 0.84 and _keyframes(p, self._c_times, self._c_values) > 0.9
+    @staticmethod
+    def _carrying(c: Cycle, p: float) -> bool:
+        return 0.26 < p < c.release_at and _keyframes(p, c.c_times, c.c_values) > 0.9
 
     def cup_pose(self, t: float) -> np.ndarray:
         """4x4 pose of the cup (base centre, z along its axis) in world.
 
         On the table it stands at its home; while carried it moves rigidly with the wrist.
         """
-        if not self.carrying(t):
+        c = self.cycle(t)
+        if not self._carrying(c, self.phase(t)):
             out = np.eye(4)
-            out[:3, 3] = self.cup_home
+            out[:3, 3] = c.cup_home
             return out
-        return self.wrist_pose(t) @ self._wrist_t_cup
+        return self.wrist_pose(t) @ c.wrist_t_cup
 
     def wrist_pose(self, t: float) -> np.ndarray:
         """4x4 pose of the wrist in world (the reference tracker frame)."""
-        p = self.phase(t)
-        pos = _keyframes(p, self._p_times, self._p_values)
-        pour = _keyframes(p, self._a_times, self._a_values) * self.pour_angle
+        c, p = self.cycle(t), self.phase(t)
+        pos = _keyframes(p, c.p_times, c.p_values)
+        pour = _keyframes(p, c.a_times, c.a_values) * c.pour_angle
         tw = 2 * np.pi * self._tremor_f * t + self._tremor_ph
         pos = pos + 0.0015 * np.sin(tw[0]).sum() / 3 * np.array([1.0, 0.6, 0.4])
         tilt = 0.01 * np.sin(tw[1])
@@ -246,13 +343,14 @@ class Scene:
 
     def contact_force(self, t: float) -> np.ndarray:
         """Normal force (N) on each of the 4 FSR regions of each fingertip, shape (5, 4)."""
-        p = self.phase(t)
-        c = _keyframes(p, self._c_times, self._c_values)
+        cyc, p = self.cycle(t), self.phase(t)
+        c = _keyframes(p, cyc.c_times, cyc.c_values)
         squeeze = np.maximum(c - self._contact_at, 0.0) / (1.0 - self._contact_at)
         total = self._grip * squeeze**1.5
-        if self._carrying(p):
-            total = total + _LOAD_GRIP_N * (squeeze > 0)
-        pour = _keyframes(p, self._a_times, self._a_values)
+        if self._carrying(cyc, p) and p > 0.27:  # off the table: the cup's weight is held
+            load = FULL_LOAD_N if cyc.full else EMPTY_LOAD_N
+            total = total + load * _smoothstep((p - 0.27) / 0.05) * (squeeze > 0)
+        pour = _keyframes(p, cyc.a_times, cyc.a_values)
         centroid = self._centroid + np.array([0.0, 0.25 * pour])  # the cup's weight rolls it
         d2 = ((_REGION_GRID[None, :, :] - centroid[:, None, :]) ** 2).sum(-1)
         w = np.exp(-d2 / 0.5)

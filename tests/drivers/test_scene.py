@@ -94,3 +94,34 @@ def test_finger_points_curl_towards_the_palm() -> None:
     open_tips = finger_points(np.zeros(22))[:, -1]
     fist = finger_points(JOINT_UPPER * 0.4)[:, -1]
     assert (fist[1:, 2] > open_tips[1:, 2] + 0.03).all()  # fingertips move to +z (palm side)
+
+
+def test_touch_tells_a_full_cup_from_an_empty_one_before_vision_can() -> None:
+    from drivers.fisheye_render import FisheyeRenderer
+
+    full = Scene(SceneConfig(seed=2, full=True))
+    empty = Scene(SceneConfig(seed=2, full=False))
+    weigh = 0.38 * full.config.cycle_s  # lifted and held still, before the paths diverge
+    a, b = FisheyeRenderer(full).render(weigh), FisheyeRenderer(empty).render(weigh)
+    assert np.array_equal(a, b)  # the wrist camera sees the same thing
+    assert np.allclose(full.joints(weigh), empty.joints(weigh))
+    felt = full.contact_force(weigh).sum() - empty.contact_force(weigh).sum()
+    assert felt > 5 * (2.5 - 0.3) * 0.9  # every touching finger holds the water's weight
+    later = 0.6 * full.config.cycle_s
+    moved = np.linalg.norm(full.wrist_pose(later)[:3, 3] - empty.wrist_pose(later)[:3, 3])
+    assert moved > 0.1  # full: carried to the container; empty: put back
+
+
+def test_human_cycles_vary_the_scene_and_robot_ones_do_not() -> None:
+    human = Scene(SceneConfig(seed=5))
+    robot = Scene(SceneConfig(seed=5, fixed_layout=True))
+    cyc = [human.cycle(k * 8.0) for k in range(12)]
+    assert len({c.cup_home.tobytes() for c in cyc}) == 12
+    assert len({c.cup_bgr for c in cyc}) > 1 and len({c.table_bgr for c in cyc}) > 1
+    assert {c.full for c in cyc} == {True, False}
+    rob = [robot.cycle(k * 8.0) for k in range(12)]
+    assert len({c.cup_home.tobytes() for c in rob}) == 1 and len({c.cup_bgr for c in rob}) == 1
+    assert {c.full for c in rob} == {True, False}
+    assert robot.glove == "robot" and np.allclose(
+        robot.wrist_pose(0.0), robot.wrist_pose(8.0), atol=0.02
+    )
