@@ -22,7 +22,17 @@ from mcap.well_known import MessageEncoding
 from mcap_protobuf.decoder import DecoderFactory
 
 from capture.episode import MAGIC, is_being_written, is_finished
-from capture.topics import CAMERA_IMAGE, DIAGNOSTICS, EXO, FSR, TF
+from capture.topics import (
+    CAMERA_IMAGE,
+    DIAGNOSTICS,
+    EXO,
+    FSR,
+    ROBOT_EE_COMMAND,
+    ROBOT_EE_POSE,
+    ROBOT_HAND_COMMAND,
+    ROBOT_HAND_STATE,
+    TF,
+)
 
 try:  # the mcap reader decompresses zstd chunks with it; a damaged chunk raises its error
     from zstandard import ZstdError
@@ -36,10 +46,15 @@ EXPECTED_SCHEMAS: dict[str, str] = {
     EXO: "uvta.ExoSample",
     TF: "foxglove.FrameTransforms",
     DIAGNOSTICS: "uvta.Diagnostics",
+    ROBOT_EE_POSE: "foxglove.PoseInFrame",
+    ROBOT_EE_COMMAND: "foxglove.PoseInFrame",
+    ROBOT_HAND_STATE: "uvta.SharpaJoints",
+    ROBOT_HAND_COMMAND: "uvta.SharpaJoints",
 }
 _TRACKER_SCHEMAS = (
     (re.compile(r"/tracker/[^/]+/pose"), "foxglove.PoseInFrame"),
     (re.compile(r"/tracker/[^/]+/raw"), "uvta.TrackerSample"),
+    (re.compile(r"/robot/tactile/[^/]+/deformation"), "foxglove.RawImage"),
 )
 SESSION, CALIBRATION, SUMMARY = "uvta.session", "uvta.calibration", "uvta.summary"
 _SKIPPED_SUFFIXES = (".unfinished", ".discarded", ".repairing")

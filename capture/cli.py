@@ -61,6 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="simulated demonstration seed (--sim)")
     p.add_argument(
+        "--robot",
+        action="store_true",
+        help="with --sim: write simulated robot teleoperation episodes (embodiment robot, "
+        "fixed scene and start pose) instead of human ones",
+    )
+    p.add_argument(
         "--warmup",
         type=float,
         default=12.0,
@@ -90,6 +96,8 @@ def _check_args(args: argparse.Namespace) -> None:
         )
     if not args.sim and args.rig is None:
         raise UsageError("say where to record from: --sim (simulated rig) or --rig FILE.toml")
+    if args.robot and not args.sim:
+        raise UsageError("--robot writes simulated robot episodes: use it with --sim")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: must be at least 1")
     if args.duration <= 0:
@@ -148,9 +156,24 @@ def _stdin_reader(ctl: _Control) -> None:
     ctl.keys.put("q")  # EOF: quit
 
 
-def _episode_path(args: argparse.Namespace, now: dt.datetime) -> tuple[str, Path]:
+def episode_path(args: argparse.Namespace, now: dt.datetime) -> tuple[str, Path]:
     episode_id = f"{now:%Y%m%dT%H%M%S}_{secrets.token_hex(2)}"
     return episode_id, args.out / args.task / f"{now:%Y%m%d}" / f"{episode_id}.mcap"
+
+
+def _wait_for_scene_cycle(session: RigSession, ctl: _Control, lead_s: float = 0.3) -> None:
+    """Simulated rig, unattended: start the episode just before the scripted demonstration's
+    next cycle, as an operator starts recording before reaching, so that each episode begins
+    with an open, untouched hand (the tactile baseline)."""
+    if session.sim is None:
+        return
+    from drivers.scene import SceneConfig
+
+    cycle_ns = int(SceneConfig().cycle_s * 1e9)
+    now = time.monotonic_ns()
+    start = session.sim.scene_t0_ns - int(lead_s * 1e9)
+    start += -(-(now - start) // cycle_ns) * cycle_ns  # the next cycle start at or after now
+    ctl.stop.wait((start - now) / 1e9)
 
 
 def _record_one(
@@ -163,7 +186,7 @@ def _record_one(
     status: StatusLine,
 ) -> EpisodeSummary:
     now = dt.datetime.now().astimezone()
-    episode_id, path = _episode_path(args, now)
+    episode_id, path = episode_path(args, now)
     metadata = session.metadata(
         task=args.task,
         episode_id=episode_id,
@@ -194,6 +217,10 @@ def run(args: argparse.Namespace) -> int:
     """Record episodes as the arguments say; returns the exit code."""
     _check_args(args)
     _repair_unfinished(args.out)
+    if args.robot:
+        from capture.robot_sim import record_robot_episodes
+
+        return record_robot_episodes(args)
     rig = None if args.sim else load_rig(args.rig)
     session = open_rig(rig, sim_seed=args.seed if args.sim else None)
     calibration = _load_calibration(args, session)
@@ -230,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
         if args.episodes is not None:
             for _ in range(args.episodes):
+                _wait_for_scene_cycle(session, ctl)
                 if ctl.stop.is_set():
                     break
                 until = time.monotonic() + args.duration

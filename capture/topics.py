@@ -29,6 +29,18 @@ TF = "/tf"
 DIAGNOSTICS = "/diagnostics"
 
 
+# Robot episodes (README "Robot episodes"): what a teleoperation log converts into.
+ROBOT_EE_POSE = "/robot/arm/ee_pose"  # foxglove.PoseInFrame, measured wrist (end effector)
+ROBOT_EE_COMMAND = "/robot/arm/ee_command"  # foxglove.PoseInFrame, commanded wrist target
+ROBOT_HAND_STATE = "/robot/hand/joint_state"  # uvta.SharpaJoints, measured 22 joints
+ROBOT_HAND_COMMAND = "/robot/hand/joint_command"  # uvta.SharpaJoints, commanded 22 joints
+
+
+def robot_deformation_topic(finger: str) -> str:
+    """`/robot/tactile/<finger>/deformation`: foxglove.RawImage of one Wave fingertip."""
+    return f"/robot/tactile/{finger}/deformation"
+
+
 def tracker_pose_topic(role: str) -> str:
     """`/tracker/<role>/pose`: foxglove.PoseInFrame in the tracking system's frame."""
     return f"/tracker/{role}/pose"

@@ -233,7 +233,7 @@ class Scene:
         # builds its own Scene) agrees on cycle k without replaying cycles 0..k-1.
         rng = np.random.default_rng([self.config.seed, k, 7])
         full = bool(rng.random() < 0.5) if self.config.full is None else self.config.full
-        if k == 0 and self.config.full is None:
+        if k == 0 and self.config.full is None and not self.config.fixed_layout:
             full = True  # the first cycle of every run pours: a recognisable demonstration
         if self.config.fixed_layout:
             cup, target, pour = self._cup0, self._target0, self._pour0

@@ -1,0 +1,206 @@
+"""One episode's streams as time-stamped arrays, for either embodiment.
+
+Read through `capture.archive` (the one archive reader). Times are the estimated capture
+times (publish time, epoch ns). Human episodes give the wrist from `/tf` (world -> wrist),
+the hand from the retargeted `/hand/sharpa/joints` and touch from the raw `/tactile/fsr`
+counts; robot episodes give the measured and commanded wrist and hand, and touch from VTPM
+of the five Wave deformation maps (training/vtpm.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture.archive import ArchiveError, Episode, open_episode
+from capture.retarget import SHARPA_JOINTS
+from capture.topics import (
+    CAMERA_IMAGE,
+    FSR,
+    ROBOT_EE_COMMAND,
+    ROBOT_EE_POSE,
+    ROBOT_HAND_COMMAND,
+    ROBOT_HAND_STATE,
+    TF,
+    WORLD,
+    WRIST,
+    robot_deformation_topic,
+)
+from drivers.scene import FINGERS
+from training.vtpm import Vtpm
+
+HUMAN, ROBOT = "human", "robot"
+
+
+class EpisodeRejected(Exception):
+    """An episode that cannot become training data; the message says why."""
+
+
+@dataclass
+class Stream:
+    """Samples of one signal: times (N,) int64 epoch ns, sorted, and values (N, ...)."""
+
+    times_ns: np.ndarray
+    values: np.ndarray
+
+
+@dataclass
+class EpisodeStreams:
+    """Everything training takes from one episode."""
+
+    path: Path
+    embodiment: str  # "human" or "robot"
+    task: str
+    episode_id: str
+    images: list[bytes]  # JPEG bytes, one per image time
+    image_times_ns: np.ndarray
+    tactile: Stream  # (N, 20): FSR counts (human) or VTPM taxels (robot)
+    wrist: Stream  # (N, 4, 4) measured wrist pose in world
+    joints: Stream  # (N, 22) measured Sharpa joints (human: retargeted)
+    wrist_command: Stream | None = None  # robot only: commanded wrist (N, 4, 4)
+    joints_command: Stream | None = None  # robot only: commanded joints (N, 22)
+    notes: list[str] = field(default_factory=list)  # what was skipped while reading
+
+
+def _pose_matrix(p: object) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    m = np.eye(4)
+    o = p.orientation  # type: ignore[attr-defined]
+    m[:3, :3] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+    m[:3, 3] = [p.position.x, p.position.y, p.position.z]  # type: ignore[attr-defined]
+    return m
+
+
+def _tf_matrix(tf: object) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    m = np.eye(4)
+    r, t = tf.rotation, tf.translation  # type: ignore[attr-defined]
+    m[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
+    m[:3, 3] = [t.x, t.y, t.z]
+    return m
+
+
+def _stream(times: list[int], values: list[np.ndarray], what: str, ep: Episode) -> Stream:
+    if len(times) < 2:
+        raise EpisodeRejected(f"{ep.path}: {what} has {len(times)} samples; need at least 2")
+    t = np.asarray(times, np.int64)
+    order = np.argsort(t, kind="stable")
+    return Stream(t[order], np.asarray(values)[order])
+
+
+def _require(ep: Episode, topics: list[str]) -> None:
+    have = ep.topics()
+    missing = [t for t in topics if have.get(t) is None or have[t].count == 0]
+    if missing:
+        raise EpisodeRejected(f"{ep.path}: no messages on {', '.join(missing)}")
+
+
+def read_streams(path: Path | str, vtpm: Vtpm | None = None) -> EpisodeStreams:
+    """Read one episode; raises ArchiveError (unreadable) or EpisodeRejected (unusable)."""
+    ep = open_episode(path)
+    embodiment = ep.session.get("embodiment", HUMAN)
+    if embodiment == HUMAN:
+        return _read_human(ep)
+    if embodiment == ROBOT:
+        return _read_robot(ep, vtpm or Vtpm.default())
+    raise EpisodeRejected(f"{ep.path}: embodiment {embodiment!r}; expected human or robot")
+
+
+def _images(msg: object, out: tuple[list[int], list[bytes]]) -> None:
+    out[0].append(msg.publish_time_ns)  # type: ignore[attr-defined]
+    out[1].append(bytes(msg.message.data))  # type: ignore[attr-defined]
+
+
+def _image_stream(ep: Episode, img: tuple[list[int], list[bytes]]) -> tuple[np.ndarray, list]:
+    """Image capture times (sorted) and their JPEGs in the same order."""
+    if len(img[0]) < 2:
+        raise EpisodeRejected(f"{ep.path}: {CAMERA_IMAGE} has {len(img[0])} images; need 2")
+    t = np.asarray(img[0], np.int64)
+    order = np.argsort(t, kind="stable")
+    return t[order], [img[1][i] for i in order]
+
+
+def _read_human(ep: Episode) -> EpisodeStreams:
+    _require(ep, [CAMERA_IMAGE, FSR, TF, SHARPA_JOINTS])
+    img: tuple[list[int], list[bytes]] = ([], [])
+    fsr_t, fsr_v, tf_t, tf_v, q_t, q_v = [], [], [], [], [], []
+    for m in ep.messages([CAMERA_IMAGE, FSR, TF, SHARPA_JOINTS]):
+        if m.topic == CAMERA_IMAGE:
+            _images(m, img)
+        elif m.topic == FSR:
+            fsr_t.append(m.publish_time_ns)
+            fsr_v.append(np.asarray(m.message.counts, np.float32))
+        elif m.topic == SHARPA_JOINTS:
+            q_t.append(m.publish_time_ns)
+            q_v.append(np.asarray(m.message.positions, np.float64))
+        else:
+            for tf in m.message.transforms:
+                if tf.parent_frame_id == WORLD and tf.child_frame_id == WRIST:
+                    tf_t.append(m.publish_time_ns)
+                    tf_v.append(_tf_matrix(tf))
+    if any(len(v) != 20 for v in fsr_v[:1]):
+        raise EpisodeRejected(f"{ep.path}: {FSR} carries {len(fsr_v[0])} counts, expected 20")
+    image_times, images = _image_stream(ep, img)
+    return EpisodeStreams(
+        path=ep.path,
+        embodiment=HUMAN,
+        task=ep.session.get("task", ""),
+        episode_id=ep.session.get("episode_id", ep.path.stem),
+        images=images,
+        image_times_ns=image_times,
+        tactile=_stream(fsr_t, fsr_v, FSR, ep),
+        wrist=_stream(tf_t, tf_v, f"{TF} world->wrist", ep),
+        joints=_stream(q_t, q_v, SHARPA_JOINTS, ep),
+    )
+
+
+def _read_robot(ep: Episode, vtpm: Vtpm) -> EpisodeStreams:
+    tactile_topics = [robot_deformation_topic(f) for f in FINGERS]
+    topics = [CAMERA_IMAGE, ROBOT_EE_POSE, ROBOT_EE_COMMAND, ROBOT_HAND_STATE, ROBOT_HAND_COMMAND]
+    _require(ep, topics + tactile_topics)
+    img: tuple[list[int], list[bytes]] = ([], [])
+    poses: dict[str, tuple[list[int], list[np.ndarray]]] = {t: ([], []) for t in topics[1:]}
+    maps: dict[int, dict[str, object]] = {}  # capture ns -> finger -> RawImage
+    finger_of = dict(zip(tactile_topics, FINGERS, strict=True))
+    for m in ep.messages(topics + tactile_topics):
+        if m.topic == CAMERA_IMAGE:
+            _images(m, img)
+        elif m.topic in finger_of:
+            maps.setdefault(m.publish_time_ns, {})[finger_of[m.topic]] = m.message
+        elif m.topic in (ROBOT_EE_POSE, ROBOT_EE_COMMAND):
+            poses[m.topic][0].append(m.publish_time_ns)
+            poses[m.topic][1].append(_pose_matrix(m.message.pose))
+        else:
+            poses[m.topic][0].append(m.publish_time_ns)
+            poses[m.topic][1].append(np.asarray(m.message.positions, np.float64))
+    # A tactile sample is the five maps of one instant; an instant missing a finger is
+    # dropped (and reported in the notes) rather than filled in.
+    complete = sorted(t for t, f in maps.items() if len(f) == len(FINGERS))
+    taxels = [vtpm.taxels(maps[t]) for t in complete]
+    s = {t: _stream(*poses[t], t, ep) for t in topics[1:]}
+    image_times, images = _image_stream(ep, img)
+    notes = []
+    if len(complete) < len(maps):
+        notes.append(f"{len(maps) - len(complete)} tactile instants lack a finger's map: skipped")
+    return EpisodeStreams(
+        path=ep.path,
+        embodiment=ROBOT,
+        task=ep.session.get("task", ""),
+        episode_id=ep.session.get("episode_id", ep.path.stem),
+        images=images,
+        image_times_ns=image_times,
+        notes=notes,
+        tactile=_stream(complete, taxels, "tactile deformation maps", ep),
+        wrist=s[ROBOT_EE_POSE],
+        joints=s[ROBOT_HAND_STATE],
+        wrist_command=s[ROBOT_EE_COMMAND],
+        joints_command=s[ROBOT_HAND_COMMAND],
+    )
+
+
+__all__ = ["HUMAN", "ROBOT", "ArchiveError", "EpisodeRejected", "EpisodeStreams", "Stream",
+           "read_streams"]  # fmt: skip
