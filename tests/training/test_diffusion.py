@@ -1,0 +1,81 @@
+"""DDPM noising and the DDIM sampler."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from training.diffusion import NoiseSchedule, ddim_timesteps, make_betas
+
+
+def test_cosine_schedule() -> None:
+    betas = make_betas("squaredcos_cap_v2", 50)
+    assert betas.shape == (50,) and betas.max() == pytest.approx(0.999)
+    ab = torch.cumprod(1 - betas, 0)
+    assert (ab[1:] < ab[:-1]).all()
+    expected = math.cos((1 / 50 + 0.008) / 1.008 * math.pi / 2) ** 2 / math.cos(
+        0.008 / 1.008 * math.pi / 2) ** 2  # fmt: skip
+    assert ab[0].item() == pytest.approx(expected)
+    assert ab[-1] < 1e-5  # the last training step is (almost) pure noise
+
+
+def test_ddim_timesteps_start_at_the_last_training_step() -> None:
+    ts = ddim_timesteps(50, 16)
+    assert len(ts) == 16 and ts[0] == 49 and ts[-1] == 0
+    assert all(a > b for a, b in itertools.pairwise(ts))
+    # "leading" spacing (step ratio 50 // 16 = 3 from 0) would start at 45
+    assert max(i * (50 // 16) for i in range(16)) == 45
+    assert ddim_timesteps(50, 50) == list(range(49, -1, -1))
+    assert ddim_timesteps(50, 1) == [49]
+    with pytest.raises(ValueError):
+        ddim_timesteps(50, 51)
+
+
+def test_add_noise_formula() -> None:
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    x0, eps = torch.randn(3, 16, 31), torch.randn(3, 16, 31)
+    k = torch.tensor([0, 20, 49])
+    xk = s.add_noise(x0, eps, k)
+    for i in range(3):
+        ab = s.alpha_bar[k[i]].float()
+        torch.testing.assert_close(xk[i], ab.sqrt() * x0[i] + (1 - ab).sqrt() * eps[i])
+
+
+def test_steps_are_uniform_over_all_levels() -> None:
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    k = s.sample_steps(20000, torch.device("cpu"), torch.Generator().manual_seed(0))
+    counts = torch.bincount(k, minlength=50)
+    assert k.min() == 0 and k.max() == 49 and counts.min() > 300
+
+
+def test_ddim_is_deterministic_given_a_generator() -> None:
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+
+    def denoise(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return 0.5 * x + 0.01 * k[:, None, None]
+
+    def run(seed: int) -> torch.Tensor:
+        return s.ddim_sample(
+            denoise, (2, 16, 31), 16, generator=torch.Generator().manual_seed(seed)
+        )
+
+    torch.testing.assert_close(run(3), run(3), rtol=0, atol=0)
+    assert not torch.allclose(run(3), run(4))
+
+
+def test_ddim_with_an_exact_denoiser_recovers_the_data_and_visits_the_steps() -> None:
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    target = torch.rand(2, 16, 31) * 1.6 - 0.8
+    seen: list[int] = []
+
+    def oracle(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        seen.append(int(k[0]))
+        ab = s.alpha_bar[k].float().view(-1, 1, 1)
+        return (x - ab.sqrt() * target) / (1 - ab).sqrt()
+
+    out = s.ddim_sample(oracle, target.shape, 16, generator=torch.Generator().manual_seed(0))
+    assert seen == ddim_timesteps(50, 16) and seen[0] == 49
+    torch.testing.assert_close(out, target, rtol=1e-4, atol=1e-4)

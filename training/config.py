@@ -1,0 +1,252 @@
+"""Model and training settings of the UVTA policy, read from TOML.
+
+A file has a `[model]` and a `[train]` table; keys left out take the defaults below (the
+paper's settings, `configs/full.toml`). `load_config("tiny")` gives the small model used by
+tests and CPU smoke runs. Values are checked here, at the edge: an unknown key or a value of
+the wrong type is a one-line `ConfigError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - 3.10 only
+    import tomli as tomllib
+
+CONFIG_DIR = Path(__file__).with_name("configs")
+PACKAGED = ("full", "tiny")
+BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
+
+
+class ConfigError(ValueError):
+    """A config file problem: which file, which key, what is wrong."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and loss weights of the UVTA model (defaults: the paper's)."""
+
+    image_size: int = 224  # square wrist RGB image fed to the encoder
+    patch_size: int = 8  # ViT-S/8
+    vit_embed_dim: int = 384  # the visual token
+    vit_depth: int = 12
+    vit_heads: int = 6
+    tactile_dim: int = 20  # VTPM token: 5 fingertips x 4 regions
+    action_dim: int = 31  # per step: wrist (first wrist_dim) then hand joints
+    wrist_dim: int = 9  # 3-D relative translation + 6-D rotation; the 22 after are joints
+    horizon: int = 16  # steps per action chunk and per future tactile trajectory
+    unet_widths: tuple[int, ...] = (256, 512, 1024)
+    unet_kernel_size: int = 5
+    unet_groups: int = 8  # GroupNorm groups
+    diffusion_step_embed_dim: int = 256
+    tactile_hidden: int = 512  # tactile head: condition -> hidden (Mish) -> horizon x tactile
+    train_diffusion_steps: int = 50
+    inference_steps: int = 16  # DDIM reverse steps
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True  # clip the predicted clean chunk to [-1, 1] while sampling
+    wrist_loss_weight: float = 0.5
+    hand_loss_weight: float = 0.5
+    tactile_loss_weight: float = 0.2  # lambda
+    use_tactile_input: bool = True  # False: the condition is the visual token only
+    use_tactile_head: bool = True  # False: no future-tactile head and no tactile loss
+    use_proprio: bool = False  # True: the normalised joint state joins the condition
+    proprio_dim: int = 22
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.image_size % self.patch_size == 0, "image_size must be a multiple of patch_size"),
+            (self.vit_embed_dim % self.vit_heads == 0, "vit_embed_dim must divide by vit_heads"),
+            (0 < self.wrist_dim < self.action_dim, "wrist_dim must be between 0 and action_dim"),
+            (len(self.unet_widths) >= 1, "unet_widths needs at least one width"),
+            (
+                self.horizon % 2 ** (len(self.unet_widths) - 1) == 0,
+                "horizon must divide by 2 ** (len(unet_widths) - 1) (one halving per level)",
+            ),
+            (
+                all(w % self.unet_groups == 0 for w in self.unet_widths),
+                "every unet width must divide by unet_groups",
+            ),
+            (self.unet_kernel_size % 2 == 1, "unet_kernel_size must be odd"),
+            (self.diffusion_step_embed_dim % 2 == 0, "diffusion_step_embed_dim must be even"),
+            (
+                1 <= self.inference_steps <= self.train_diffusion_steps,
+                "inference_steps must be between 1 and train_diffusion_steps",
+            ),
+            (
+                self.beta_schedule in BETA_SCHEDULES,
+                f"beta_schedule must be one of {BETA_SCHEDULES}",
+            ),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+        positive = ("image_size", "patch_size", "vit_embed_dim", "vit_depth", "vit_heads",
+                    "tactile_dim", "horizon", "tactile_hidden", "proprio_dim")  # fmt: skip
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1")
+
+    @property
+    def hand_dim(self) -> int:
+        """Number of hand-joint dimensions per action step."""
+        return self.action_dim - self.wrist_dim
+
+    @property
+    def condition_dim(self) -> int:
+        """Width of the fused condition vector (404 with the paper's settings)."""
+        width = self.vit_embed_dim
+        width += self.tactile_dim if self.use_tactile_input else 0
+        width += self.proprio_dim if self.use_proprio else 0
+        return width
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of one co-training run (defaults: the paper's)."""
+
+    batch_size: int = 250
+    epochs: int = 300
+    lr: float = 1e-4
+    # AdamW as in diffusion_policy's image U-Net recipe: betas (0.95, 0.999), eps 1e-8 and
+    # weight_decay 1e-6; cosine learning-rate decay after a 500-step linear warm-up.
+    weight_decay: float = 1e-6
+    adam_betas: tuple[float, ...] = (0.95, 0.999)
+    adam_eps: float = 1e-8
+    lr_warmup_steps: int = 500
+    # EMA of the weights, diffusion_policy's schedule (its training config uses power 0.75):
+    # decay = 1 - (1 + step / inv_gamma) ** -power, clipped to [ema_min_decay, ema_max_decay].
+    ema_power: float = 0.75
+    ema_inv_gamma: float = 1.0
+    ema_min_decay: float = 0.0
+    ema_max_decay: float = 0.9999
+    ema_update_after_step: int = 0
+    checkpoint_every: int = 10  # epochs
+    num_workers: int = 4
+    seed: int = 0
+    bf16: str = "auto"  # "auto": bf16 autocast on CUDA only; "on" or "off" to force
+
+    def __post_init__(self) -> None:
+        if self.bf16 not in ("auto", "on", "off"):
+            raise ValueError("bf16 must be 'auto', 'on' or 'off'")
+        if len(self.adam_betas) != 2:
+            raise ValueError("adam_betas must have two values")
+        if not 0.0 <= self.ema_min_decay <= self.ema_max_decay <= 1.0:
+            raise ValueError("need 0 <= ema_min_decay <= ema_max_decay <= 1")
+        for name in ("batch_size", "epochs", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1")
+        if self.lr <= 0 or self.num_workers < 0:
+            raise ValueError("lr must be positive and num_workers not negative")
+
+    def use_bf16(self, device_type: str) -> bool:
+        """Whether to autocast to bf16 on a device of this type ("cuda", "cpu")."""
+        return self.bf16 == "on" or (self.bf16 == "auto" and device_type == "cuda")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run needs besides data: the model and the optimisation."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    source: str = "defaults"  # where it was read from, for messages and checkpoints
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain tables (lists for tuples) for TOML, JSON or checkpoint metadata."""
+        return {name: _table(getattr(self, name)) for name in ("model", "train")}
+
+    def to_toml(self) -> str:
+        """This config as a TOML document that `load_config` reads back unchanged."""
+        lines: list[str] = []
+        for name, table in self.to_dict().items():
+            lines.append(f"[{name}]")
+            lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+            lines.append("")
+        return "\n".join(lines)
+
+
+def load_config(name_or_path: str | Path) -> RunConfig:
+    """Read a packaged config ("full", "tiny") or a user's TOML file."""
+    text = str(name_or_path)
+    path = CONFIG_DIR / f"{text}.toml" if text in PACKAGED else Path(text)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(
+            f"config {path}: file not found (packaged configs: {', '.join(PACKAGED)})"
+        ) from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"config {path}: cannot read: {e}") from None
+    return config_from_dict(doc, str(path))
+
+
+def config_from_dict(doc: dict[str, Any], source: str = "<dict>") -> RunConfig:
+    """Build a checked `RunConfig` from `{"model": {...}, "train": {...}}` tables."""
+    unknown = sorted(set(doc) - {"model", "train"})
+    if unknown:
+        raise ConfigError(
+            f"config {source}: unknown table {unknown[0]!r}; expected [model] and [train]"
+        )
+    model = _section(ModelConfig, doc.get("model", {}), "model", source)
+    train = _section(TrainConfig, doc.get("train", {}), "train", source)
+    return RunConfig(model, train, source)
+
+
+def _table(obj: Any) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def _check(value: Any, kind: Any) -> Any:
+    """`value` as `kind` (int, float, bool, str or tuple[...]), or None if it is not one."""
+    if typing.get_origin(kind) is tuple:
+        item = typing.get_args(kind)[0]
+        if not isinstance(value, list):
+            return None
+        items = [_check(v, item) for v in value]
+        return None if any(v is None for v in items) else tuple(items)
+    if isinstance(value, bool) != (kind is bool):
+        return None
+    if kind is float and isinstance(value, (int, float)):
+        return float(value)
+    return value if isinstance(value, kind) else None
+
+
+def _section(cls: type, values: Any, name: str, source: str) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f"config {source}: {name} must be a table [{name}]")
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in fields(cls) if f.name != "source"]
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(
+                f"config {source}: [{name}] has unknown key {key!r}; "
+                f"expected one of {', '.join(known)}"
+            )
+        kind = hints[key]
+        checked = _check(value, kind)
+        if checked is None:
+            shown = getattr(kind, "__name__", None) or str(kind).replace("typing.", "")
+            raise ConfigError(f"config {source}: [{name}] {key} must be {shown}, got {value!r}")
+        out[key] = checked
+    try:
+        return cls(**out)
+    except ValueError as e:
+        raise ConfigError(f"config {source}: [{name}] {e}") from None
