@@ -73,8 +73,20 @@ class CachedEpisode:
         return self.arrays[name]
 
 
+def square_rgb(bgr: np.ndarray, size: int) -> np.ndarray:
+    """A BGR camera image -> (3, size, size) uint8 RGB: its centre square, resized.
+
+    The one image transform of training and deployment (training.policy uses it too)."""
+    h, w = bgr.shape[:2]
+    side = min(h, w)
+    y0, x0 = (h - side) // 2, (w - side) // 2
+    sq = cv2.resize(bgr[y0 : y0 + side, x0 : x0 + side], (size, size),
+                    interpolation=cv2.INTER_AREA)  # fmt: skip
+    return np.ascontiguousarray(sq[:, :, ::-1].transpose(2, 0, 1))  # BGR->RGB, HWC->CHW
+
+
 def _image_array(jpegs: list[bytes], size: int) -> np.ndarray:
-    """JPEGs -> (N, 3, size, size) uint8 RGB: the centre square, resized."""
+    """JPEGs -> (N, 3, size, size) uint8 RGB."""
     out = np.empty((len(jpegs), 3, size, size), np.uint8)
     flags = cv2.IMREAD_COLOR
     for i, data in enumerate(jpegs):
@@ -86,12 +98,7 @@ def _image_array(jpegs: list[bytes], size: int) -> np.ndarray:
             flags = _REDUCED[shrink]
             if shrink > 1:
                 img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-        h, w = img.shape[:2]
-        side = min(h, w)
-        y0, x0 = (h - side) // 2, (w - side) // 2
-        sq = cv2.resize(img[y0 : y0 + side, x0 : x0 + side], (size, size),
-                        interpolation=cv2.INTER_AREA)  # fmt: skip
-        out[i] = sq[:, :, ::-1].transpose(2, 0, 1)  # BGR -> RGB, HWC -> CHW
+        out[i] = square_rgb(img, size)
     return out
 
 
@@ -230,4 +237,11 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-__all__ = ["ARRAYS", "CachedEpisode", "EpisodeCache", "default_cache_dir", "file_digest"]
+__all__ = [
+    "ARRAYS",
+    "CachedEpisode",
+    "EpisodeCache",
+    "default_cache_dir",
+    "file_digest",
+    "square_rgb",
+]
