@@ -18,6 +18,7 @@ from capture.archive import ArchiveError, Episode, open_episode
 from capture.retarget import SHARPA_JOINTS
 from capture.topics import (
     CAMERA_IMAGE,
+    EXO,
     FSR,
     ROBOT_EE_COMMAND,
     ROBOT_EE_POSE,
@@ -124,11 +125,33 @@ def _image_stream(ep: Episode, img: tuple[list[int], list[bytes]]) -> tuple[np.n
     return t[order], [img[1][i] for i in order]
 
 
-def _read_human(ep: Episode) -> EpisodeStreams:
-    _require(ep, [CAMERA_IMAGE, FSR, TF, SHARPA_JOINTS])
+def _largest_gap_s(times: list[int], span: tuple[int, int]) -> float:
+    """The longest stretch of `span` (ns) without a sample, in seconds."""
+    t = np.asarray([span[0], *sorted(times), span[1]], np.int64)
+    return float(np.diff(t).max()) / 1e9
+
+
+def _retarget(exo_t: list[int], exo_angles: list[np.ndarray], rate_hz: float) -> Stream:
+    """Sharpa joints from the raw exoskeleton angles (exo FK + IK), at about `rate_hz`."""
+    from ik import SharpaIK, load_exo
+
+    exo, ik = load_exo(), SharpaIK()
+    t = np.asarray(exo_t, np.int64)
+    order = np.argsort(t, kind="stable")
+    keep, last = [], None
+    for i in order:  # thin the 500 Hz encoder stream to the rate the frames need
+        if last is None or t[i] - last >= 1e9 / rate_hz:
+            keep.append(i)
+            last = t[i]
+    q = [ik.solve(exo.fingertips(exo_angles[i])) for i in keep]
+    return Stream(t[keep], np.asarray(q))
+
+
+def _read_human(ep: Episode, max_gap_s: float = 0.1) -> EpisodeStreams:
+    _require(ep, [CAMERA_IMAGE, FSR, TF])
     img: tuple[list[int], list[bytes]] = ([], [])
-    fsr_t, fsr_v, tf_t, tf_v, q_t, q_v = [], [], [], [], [], []
-    for m in ep.messages([CAMERA_IMAGE, FSR, TF, SHARPA_JOINTS]):
+    fsr_t, fsr_v, tf_t, tf_v, q_t, q_v, exo_t, exo_v = [], [], [], [], [], [], [], []
+    for m in ep.messages([CAMERA_IMAGE, FSR, TF, SHARPA_JOINTS, EXO]):
         if m.topic == CAMERA_IMAGE:
             _images(m, img)
         elif m.topic == FSR:
@@ -137,6 +160,9 @@ def _read_human(ep: Episode) -> EpisodeStreams:
         elif m.topic == SHARPA_JOINTS:
             q_t.append(m.publish_time_ns)
             q_v.append(np.asarray(m.message.positions, np.float64))
+        elif m.topic == EXO:
+            exo_t.append(m.publish_time_ns)
+            exo_v.append(np.asarray(m.message.angles, np.float64))
         else:
             for tf in m.message.transforms:
                 if tf.parent_frame_id == WORLD and tf.child_frame_id == WRIST:
@@ -145,6 +171,18 @@ def _read_human(ep: Episode) -> EpisodeStreams:
     if any(len(v) != 20 for v in fsr_v[:1]):
         raise EpisodeRejected(f"{ep.path}: {FSR} carries {len(fsr_v[0])} counts, expected 20")
     image_times, images = _image_stream(ep, img)
+    notes = []
+    # The online retargeting skips exo samples when the recorder's machine is busy; the raw
+    # encoders are complete, so where the derived joints have holes they are recomputed.
+    span = (int(image_times[0]), int(image_times[-1]))
+    gap = _largest_gap_s(q_t, span) if q_t else float("inf")
+    if gap > max_gap_s:
+        if not exo_t:
+            raise EpisodeRejected(f"{ep.path}: no messages on {SHARPA_JOINTS} or {EXO}")
+        joints = _retarget(exo_t, exo_v, 100.0)
+        notes.append(f"{SHARPA_JOINTS} has gaps up to {gap:.2f} s: retargeted {EXO} instead")
+    else:
+        joints = _stream(q_t, q_v, SHARPA_JOINTS, ep)
     return EpisodeStreams(
         path=ep.path,
         embodiment=HUMAN,
@@ -154,7 +192,8 @@ def _read_human(ep: Episode) -> EpisodeStreams:
         image_times_ns=image_times,
         tactile=_stream(fsr_t, fsr_v, FSR, ep),
         wrist=_stream(tf_t, tf_v, f"{TF} world->wrist", ep),
-        joints=_stream(q_t, q_v, SHARPA_JOINTS, ep),
+        joints=joints,
+        notes=notes,
     )
 
 

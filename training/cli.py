@@ -1,0 +1,174 @@
+"""`uvta-train`: co-train a UVTA policy on archives, or inspect what the archives hold."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from training.cache import EpisodeCache, default_cache_dir
+from training.checkpoint import CheckpointError
+from training.config import ConfigError, load_config
+from training.dataset import DatasetError, EpisodeSet, fit_normalizer, load_episodes
+from training.frames import FrameConfig
+from training.streams import HUMAN, ROBOT
+from training.train import ABLATIONS, TrainOptions, train
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of uvta-train."""
+    p = argparse.ArgumentParser(
+        prog="uvta-train",
+        description="Co-train one UVTA policy per task on human and robot MCAP episodes "
+        "(equal sampling mass per embodiment, EMA weights, checkpoints with exact resume). "
+        "Under `torchrun --nproc-per-node N` it trains with DDP.",
+        epilog="Episodes are processed once into a cache (--cache); a changed archive is "
+        "processed again. Unusable archives are skipped with a warning naming the file "
+        "(--strict makes that an error).",
+    )
+    p.add_argument(
+        "--archives",
+        nargs="+",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="archive folders (or .mcap files) with human and robot episodes",
+    )
+    p.add_argument("--task", help="train on this task's episodes, e.g. liquid_transfer")
+    p.add_argument("--out", type=Path, help="run folder: checkpoints, policy, logs")
+    p.add_argument(
+        "--config",
+        default="full",
+        help="'full' (the paper's), 'tiny' (CPU smoke runs) or a TOML file",
+    )
+    p.add_argument("--epochs", type=int, help="override the config's epoch count")
+    p.add_argument("--batch-size", type=int, help="override the config's batch size")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--ablation",
+        choices=list(ABLATIONS),
+        default="full",
+        help="Table 1 variant: full, human_only, robot_only, no_tactile_prediction, "
+        "vision_only, with_proprio",
+    )
+    p.add_argument(
+        "--human-episodes",
+        type=int,
+        metavar="N",
+        help="use only N human episodes (the scaling study: 0, 250, 500, ...)",
+    )
+    p.add_argument(
+        "--holdout",
+        type=int,
+        metavar="N",
+        help="robot episodes held out to measure action error (default 10%%, >= 1)",
+    )
+    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--cache", type=Path, help=f"processed-episode cache ({default_cache_dir()})")
+    p.add_argument("--workers", type=int, default=2, help="processes for new archives (2)")
+    p.add_argument(
+        "--inspect",
+        action="store_true",
+        help="print the dataset (episodes, frames, ranges, rejects) and exit",
+    )
+    p.add_argument("--strict", action="store_true", help="an unusable archive is an error")
+    return p
+
+
+def _ranges(low: np.ndarray, high: np.ndarray) -> str:
+    return f"[{low.min():.4g}, {high.max():.4g}]"
+
+
+def inspect(found: EpisodeSet, out: object = sys.stdout) -> None:
+    """Print episodes per embodiment, frames, normalisation ranges and rejected archives."""
+    w = out.write  # type: ignore[attr-defined]
+    w(f"{'embodiment':<12}{'episodes':>9}{'frames':>9}{'seconds':>9}\n")
+    for emb in (HUMAN, ROBOT):
+        eps = found.by_embodiment(emb)
+        frames = sum(e.frames for e in eps)
+        w(f"{emb:<12}{len(eps):>9}{frames:>9}{frames / 30.0:>9.1f}\n")
+    if found.episodes:
+        norm = fit_normalizer(found.episodes)
+        w("\nnormalisation ranges (min-max per embodiment, mapped to [-1, 1]):\n")
+        for emb in norm.embodiments:
+            st = norm.stats[emb]
+            a = st["action"]
+            w(
+                f"  {emb}: wrist translation (m) {_ranges(a.low[:3], a.high[:3])}, "
+                f"joints (rad) {_ranges(a.low[9:], a.high[9:])}, "
+                f"touch {_ranges(st['tactile'].low, st['tactile'].high)} "
+                f"({'FSR counts' if emb == HUMAN else 'VTPM deformation'}, baseline-corrected)\n"
+            )
+    notes = [(e.meta["source"], n) for e in found.episodes for n in e.meta.get("notes", [])]
+    if notes:
+        w("\ntrimmed:\n")
+        for src, n in notes:
+            w(f"  {src}: {n}\n")
+    if found.other_task:
+        w(f"\n{found.other_task} episode(s) of other tasks not used\n")
+    w(f"\nrejected: {len(found.rejected)}\n")
+    for r in found.rejected:
+        w(f"  {r.reason}\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of uvta-train."""
+    args = build_parser().parse_args(argv)
+    try:
+        config = load_config(args.config)
+        overrides = {
+            k: v
+            for k, v in (
+                ("epochs", args.epochs),
+                ("batch_size", args.batch_size),
+                ("seed", args.seed),
+            )
+            if v is not None
+        }
+        if overrides:
+            config = dataclasses.replace(
+                config, train=dataclasses.replace(config.train, **overrides)
+            )
+        if args.inspect:
+            cache = EpisodeCache(
+                args.cache, FrameConfig(horizon=config.model.horizon), config.model.image_size
+            )
+            found = load_episodes(args.archives, cache, args.task, args.strict, args.workers)
+            inspect(found)
+            return 0
+        if args.task is None or args.out is None:
+            raise DatasetError("training needs --task and --out (or use --inspect)")
+        result = train(
+            TrainOptions(
+                archives=args.archives,
+                task=args.task,
+                out=args.out,
+                config=config,
+                ablation=args.ablation,
+                human_episodes=args.human_episodes,
+                holdout=args.holdout,
+                resume=args.resume,
+                cache_dir=args.cache,
+                strict=args.strict,
+                workers=args.workers,
+                device=args.device,
+            )
+        )
+    except (ConfigError, DatasetError, CheckpointError, ValueError) as e:
+        print(f"uvta-train: {e}", file=sys.stderr)
+        return 2
+    held = result.heldout
+    print(
+        f"trained {result.epochs} epochs ({result.steps} steps); final loss "
+        f"{result.last_loss.get('loss', float('nan')):.4f}; policy in {result.policy_dir}"
+        + (f"; held-out action error {held.normalised_mse:.4f}" if held else "")
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Held-out action error: how far sampled robot action chunks land from the recorded ones.
+
+The policy samples a chunk (DDIM) for held-out robot frames; the error is measured over the
+real steps of each chunk, in the robot's normalised units (all 31 dims, the scale the model
+is trained on) and in physical units (wrist translation mm, joint angles rad). Sampling is
+seeded, so two models are compared on the same noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from training.dataset import UVTADataset
+from training.frames import WRIST_DIM
+from training.model import UVTAPolicy
+
+
+@dataclass(frozen=True)
+class ActionError:
+    """Mean errors over the real steps of the evaluated chunks."""
+
+    frames: int
+    normalised_mse: float  # all 31 dims, robot-normalised units
+    wrist_mm: float  # RMS wrist translation error
+    joints_rad: float  # RMS joint angle error
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain values for logs and reports."""
+        return {
+            "frames": self.frames,
+            "normalised_mse": self.normalised_mse,
+            "wrist_mm": self.wrist_mm,
+            "joints_rad": self.joints_rad,
+        }
+
+
+@torch.no_grad()
+def heldout_action_error(
+    model: UVTAPolicy,
+    dataset: UVTADataset,
+    max_frames: int = 512,
+    batch_size: int = 64,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+) -> ActionError:
+    """Sample chunks for up to `max_frames` frames of `dataset` (evenly spread) and score them."""
+    n = len(dataset)
+    pick = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(np.int64))
+    gen = torch.Generator(device=device).manual_seed(seed)
+    model.eval()
+    sq_norm = sq_wrist = sq_joint = 0.0
+    steps = 0
+    for i in range(0, len(pick), batch_size):
+        b = dataset.__getitems__(pick[i : i + batch_size].tolist())
+        b = {k: v.to(device) for k, v in b.items()}
+        pred = model.sample(b["image"], b["tactile"], b["proprio"], generator=gen)
+        mask = b["action_mask"].to(pred.dtype)
+        target = b["action"]
+        sq_norm += float((((pred - target) ** 2).mean(-1) * mask).sum())
+        raw_p = dataset.normalizer.unnormalize("robot", "action", pred)
+        raw_t = dataset.normalizer.unnormalize("robot", "action", target)
+        sq_wrist += float((((raw_p[..., :3] - raw_t[..., :3]) ** 2).sum(-1) * mask).sum())
+        sq_joint += float(
+            (((raw_p[..., WRIST_DIM:] - raw_t[..., WRIST_DIM:]) ** 2).mean(-1) * mask).sum()
+        )
+        steps += int(mask.sum())
+    steps = max(steps, 1)
+    return ActionError(
+        frames=len(pick),
+        normalised_mse=sq_norm / steps,
+        wrist_mm=1000.0 * (sq_wrist / steps) ** 0.5,
+        joints_rad=(sq_joint / steps) ** 0.5,
+    )
+
+
+__all__ = ["ActionError", "heldout_action_error"]

@@ -1,0 +1,480 @@
+"""Co-training one UVTA policy on human and robot episodes (paper, Section IV-D).
+
+One run per task: human and robot episodes are processed once (training.cache), split (a
+few robot episodes are held out to measure action error), normalised with per-embodiment
+statistics fitted on the training split, and sampled with equal mass per embodiment. AdamW
+with warm-up and cosine decay, EMA weights for evaluation and export, checkpoints every N
+epochs with an exact resume. Under `torchrun` it runs DDP: statistics are computed once on
+rank 0 and broadcast, EMA, evaluation and checkpoints live on rank 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
+
+from training.cache import CachedEpisode, EpisodeCache
+from training.checkpoint import (
+    CHECKPOINTS,
+    POLICY,
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from training.config import RunConfig
+from training.dataset import (
+    DatasetError,
+    EpisodeSet,
+    UVTADataset,
+    collate_batch,
+    fit_normalizer,
+    load_episodes,
+)
+from training.ema import EMA
+from training.evaluate import ActionError, heldout_action_error
+from training.frames import FrameConfig
+from training.model import UVTAPolicy
+from training.normalizer import Normalizer
+from training.sampler import BalancedSampler
+from training.streams import HUMAN, ROBOT
+
+#: Table 1's ablations: model switches, or which embodiments train.
+ABLATIONS: dict[str, dict[str, bool]] = {
+    "full": {},
+    "human_only": {},
+    "robot_only": {},
+    "no_tactile_prediction": {"use_tactile_head": False},
+    "vision_only": {"use_tactile_input": False, "use_tactile_head": False},
+    "with_proprio": {"use_proprio": True},
+}
+
+
+@dataclass
+class TrainOptions:
+    """One training run."""
+
+    archives: list[Path]
+    task: str
+    out: Path
+    config: RunConfig
+    ablation: str = "full"
+    human_episodes: int | None = None  # use only the first N human episodes (scaling study)
+    holdout: int | None = None  # robot episodes held out for evaluation (None: 10%, >= 1)
+    resume: bool = False
+    cache_dir: Path | None = None
+    strict: bool = False
+    workers: int = 2  # processes turning new archives into cached frames
+    device: str | None = None  # default: cuda when available
+    log_every: int = 20  # steps between progress lines
+    eval_frames: int = 256  # held-out frames scored at each checkpoint
+    say: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr, flush=True))
+
+
+@dataclass
+class TrainResult:
+    """What a finished run reports."""
+
+    epochs: int
+    steps: int
+    last_loss: dict[str, float]
+    heldout: ActionError | None
+    policy_dir: Path | None
+    history: list[dict[str, Any]]
+
+
+@dataclass
+class _Data:
+    train: UVTADataset
+    heldout: UVTADataset | None
+    normalizer: Normalizer
+    manifest: dict[str, Any]
+
+
+def model_config_for(config: RunConfig, ablation: str) -> RunConfig:
+    """The run's config with the ablation's model switches applied."""
+    if ablation not in ABLATIONS:
+        raise DatasetError(f"--ablation {ablation!r}: choose one of {', '.join(ABLATIONS)}")
+    model = dataclasses.replace(config.model, **ABLATIONS[ablation])
+    return dataclasses.replace(config, model=model)
+
+
+def _digest(ep: CachedEpisode) -> str:
+    return ep.directory.name.split("-")[0]
+
+
+def split_episodes(
+    found: EpisodeSet, options: TrainOptions, seed: int
+) -> tuple[list[CachedEpisode], list[CachedEpisode], list[CachedEpisode]]:
+    """(train human, train robot, held-out robot), chosen reproducibly from content hashes."""
+    rng = np.random.default_rng(seed)
+
+    def shuffled(eps: list[CachedEpisode]) -> list[CachedEpisode]:
+        eps = sorted(eps, key=_digest)
+        return [eps[i] for i in rng.permutation(len(eps))]
+
+    human, robot = shuffled(found.by_embodiment(HUMAN)), shuffled(found.by_embodiment(ROBOT))
+    n_hold = options.holdout if options.holdout is not None else max(1, len(robot) // 10)
+    if robot and n_hold >= len(robot):
+        raise DatasetError(
+            f"{len(robot)} robot episode(s) and --holdout {n_hold}: keep some for training"
+        )
+    heldout, robot = robot[:n_hold], robot[n_hold:]
+    if options.human_episodes is not None:
+        if options.human_episodes > len(human):
+            raise DatasetError(
+                f"--human-episodes {options.human_episodes}: only {len(human)} human episodes"
+            )
+        human = human[: options.human_episodes]
+    return human, robot, heldout
+
+
+def _manifest(groups: dict[str, list[CachedEpisode]], options: TrainOptions) -> dict[str, Any]:
+    rows = [
+        {
+            "split": split,
+            "source": ep.meta["source"],
+            "digest": _digest(ep),
+            "embodiment": ep.embodiment,
+            "frames": ep.frames,
+            "episode_id": ep.meta["episode_id"],
+        }
+        for split, eps in groups.items()
+        for ep in eps
+    ]
+    return {
+        "task": options.task,
+        "ablation": options.ablation,
+        "human_episodes": options.human_episodes,
+        "episodes": rows,
+    }
+
+
+def prepare_data(options: TrainOptions, config: RunConfig, rank: int = 0) -> _Data:
+    """Process, split and normalise the archives (statistics from rank 0 under DDP)."""
+    cache = EpisodeCache(
+        options.cache_dir,
+        FrameConfig(horizon=config.model.horizon),
+        image_size=config.model.image_size,
+    )
+    ddp = dist.is_available() and dist.is_initialized()
+    quiet = (lambda _m: None) if rank else options.say
+    if ddp and rank:
+        dist.barrier()  # rank 0 processes new archives first
+    found = load_episodes(
+        options.archives, cache, options.task, options.strict, options.workers, quiet
+    )
+    if ddp and not rank:
+        dist.barrier()
+    if not found.episodes:
+        raise DatasetError(
+            f"no usable {options.task} episodes under {', '.join(map(str, options.archives))}"
+        )
+    human, robot, heldout = split_episodes(found, options, config.train.seed)
+    stats = [fit_normalizer(human + robot).to_dict() if not rank else None]
+    if ddp:
+        dist.broadcast_object_list(stats, src=0)
+    normalizer = Normalizer.from_dict(stats[0])
+    train_eps = {"human_only": human, "robot_only": robot}.get(options.ablation, human + robot)
+    if not train_eps:
+        raise DatasetError(f"ablation {options.ablation}: no episodes left to train on")
+    if heldout and ROBOT not in normalizer.stats:
+        raise DatasetError("no robot training episodes: the policy could not decode actions")
+    used = {id(e) for e in train_eps}
+    unused = [e for e in human + robot if id(e) not in used]
+    manifest = _manifest({"train": train_eps, "heldout": heldout, "unused": unused}, options)
+    eval_ds = UVTADataset(heldout, normalizer) if heldout else None
+    return _Data(UVTADataset(train_eps, normalizer), eval_ds, normalizer, manifest)
+
+
+def _lr_lambda(warmup: int, total: int) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+    return f
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, world size, local rank); starts the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def train(options: TrainOptions) -> TrainResult:
+    """Run (or resume) one co-training run; returns its last losses and held-out error."""
+    rank, world, local_rank = _distributed()
+    config = model_config_for(options.config, options.ablation)
+    tc = config.train
+    if options.device:
+        device = torch.device(options.device)
+    elif torch.cuda.is_available():
+        device = torch.device("cuda", local_rank)
+    else:
+        device = torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    torch.manual_seed(tc.seed)
+    data = prepare_data(options, config, rank)
+    say = options.say if rank == 0 else (lambda _m: None)
+    _describe(data, config, options, say)
+
+    model = UVTAPolicy(config.model).to(device)
+    ema = EMA(
+        model,
+        tc.ema_power,
+        tc.ema_inv_gamma,
+        tc.ema_min_decay,
+        tc.ema_max_decay,
+        tc.ema_update_after_step,
+    )
+    optimizer = torch.optim.AdamW(
+        model.parameters(),
+        lr=tc.lr,
+        betas=tuple(tc.adam_betas),
+        eps=tc.adam_eps,
+        weight_decay=tc.weight_decay,
+    )
+    sampler = BalancedSampler(data.train.embodiment_of, seed=tc.seed, rank=rank, world_size=world)
+    per_rank = max(1, tc.batch_size // world)
+    loader = DataLoader(
+        data.train,
+        batch_size=per_rank,
+        sampler=sampler,
+        collate_fn=collate_batch,
+        num_workers=tc.num_workers,
+        persistent_workers=tc.num_workers > 0,
+        pin_memory=device.type == "cuda",
+    )
+    steps_per_epoch = len(loader)
+    total_steps = tc.epochs * steps_per_epoch
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, _lr_lambda(min(tc.lr_warmup_steps, max(1, total_steps // 10)), total_steps)
+    )
+    noise_gen = torch.Generator(device=device).manual_seed(tc.seed * 1000 + rank)
+    start_epoch, step = 0, 0
+    if options.resume:
+        start_epoch, step = _resume(
+            options.out, model, ema, optimizer, scheduler, noise_gen, data.manifest, device, say
+        )
+    net: torch.nn.Module = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    autocast = (
+        torch.autocast(device.type, dtype=torch.bfloat16)
+        if tc.use_bf16(device.type)
+        else nullcontext()
+    )
+    history: list[dict[str, Any]] = []
+    log_path = options.out / "train_log.jsonl"
+    if rank == 0:
+        options.out.mkdir(parents=True, exist_ok=True)
+        (options.out / "dataset").mkdir(exist_ok=True)
+        (options.out / "dataset" / "normalizer.json").write_text(
+            json.dumps(data.normalizer.to_dict())
+        )
+        (options.out / "dataset" / "manifest.json").write_text(json.dumps(data.manifest, indent=1))
+    last: dict[str, float] = {}
+    heldout: ActionError | None = None
+    policy_dir: Path | None = None
+    t_start, steps_at_start = time.monotonic(), step
+    for epoch in range(start_epoch, tc.epochs):
+        sampler.set_epoch(epoch)
+        model.train()
+        for batch in loader:
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            with autocast:
+                parts = net(batch, generator=noise_gen)
+            parts["loss"].backward()
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            ema.update(model)
+            step += 1
+            last = {k: float(v.detach()) for k, v in parts.items()}
+            if rank == 0 and (step % options.log_every == 0 or step == total_steps):
+                rate = (step - steps_at_start) * tc.batch_size / (time.monotonic() - t_start)
+                eta = (total_steps - step) * tc.batch_size / max(rate, 1e-9)
+                say(
+                    f"epoch {epoch + 1}/{tc.epochs} step {step}/{total_steps} "
+                    f"loss {last['loss']:.4f} (wrist {last['wrist']:.4f} hand {last['hand']:.4f}"
+                    f" tactile {last['tactile']:.4f}) {rate:.0f} samples/s "
+                    f"ETA {_duration(eta)}"
+                )
+                _log(log_path, {"epoch": epoch + 1, "step": step, **last, "samples_per_s": rate})
+        done = epoch + 1
+        if done % tc.checkpoint_every == 0 or done == tc.epochs:
+            if rank == 0:
+                heldout = _evaluate(ema.model, data, options, device, done, say)
+                row = {
+                    "epoch": done,
+                    "step": step,
+                    **last,
+                    **({"heldout": heldout.as_dict()} if heldout else {}),
+                }
+                history.append(row)
+                _log(log_path, row)
+                policy_dir = _save(
+                    options.out,
+                    config,
+                    data,
+                    model,
+                    ema,
+                    optimizer,
+                    scheduler,
+                    noise_gen,
+                    done,
+                    step,
+                    say,
+                )
+            if world > 1:
+                dist.barrier()
+    return TrainResult(tc.epochs, step, last, heldout, policy_dir, history)
+
+
+def _describe(data: _Data, config: RunConfig, options: TrainOptions, say: Callable) -> None:
+    by = {HUMAN: 0, ROBOT: 0}
+    for ep in data.train.episodes:
+        by[ep.embodiment] += 1
+    held = len(data.heldout.episodes) if data.heldout else 0
+    counts = config.model
+    say(
+        f"task {options.task}, ablation {options.ablation}: {by[HUMAN]} human + {by[ROBOT]} "
+        f"robot training episodes ({len(data.train)} samples), {held} robot held out; "
+        f"image {counts.image_size}, condition {counts.condition_dim}-D"
+    )
+
+
+def _evaluate(
+    model: UVTAPolicy,
+    data: _Data,
+    options: TrainOptions,
+    device: torch.device,
+    epoch: int,
+    say: Callable,
+) -> ActionError | None:
+    if data.heldout is None:
+        return None
+    err = heldout_action_error(model, data.heldout, options.eval_frames, device=device)
+    say(
+        f"epoch {epoch}: held-out robot action error {err.normalised_mse:.4f} (normalised), "
+        f"wrist {err.wrist_mm:.1f} mm, joints {err.joints_rad:.3f} rad over {err.frames} frames"
+    )
+    return err
+
+
+def _save(
+    out: Path,
+    config: RunConfig,
+    data: _Data,
+    model: UVTAPolicy,
+    ema: EMA,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    noise_gen: torch.Generator,
+    epoch: int,
+    step: int,
+    say: Callable,
+) -> Path:
+    trainer = {
+        "epoch": epoch,
+        "step": step,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "ema_step": ema.step,
+        "ema_last_decay": ema.last_decay,
+        "rng_cpu": torch.get_rng_state(),
+        "rng_noise": noise_gen.get_state(),
+    }
+    ckpt = save_checkpoint(
+        out / CHECKPOINTS / f"epoch_{epoch:04d}",
+        config,
+        data.normalizer,
+        data.manifest,
+        ema.model.state_dict(),
+        model.state_dict(),
+        trainer,
+    )
+    policy = save_checkpoint(
+        out / POLICY, config, data.normalizer, data.manifest, ema.model.state_dict()
+    )
+    say(f"saved {ckpt} and the EMA policy {policy}")
+    return policy
+
+
+def _resume(
+    out: Path,
+    model: UVTAPolicy,
+    ema: EMA,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    noise_gen: torch.Generator,
+    manifest: dict[str, Any],
+    device: torch.device,
+    say: Callable,
+) -> tuple[int, int]:
+    path = latest_checkpoint(out)
+    if path is None:
+        raise CheckpointError(f"--resume: no checkpoint under {out / CHECKPOINTS}")
+    ck = load_checkpoint(path)
+    if ck.model_state is None or ck.trainer_state is None:
+        raise CheckpointError(f"{path}: has no training state to resume from")
+    digests = sorted(r["digest"] + r["split"] for r in manifest["episodes"])
+    if digests != sorted(r["digest"] + r["split"] for r in ck.manifest["episodes"]):
+        raise CheckpointError(
+            f"{path}: the dataset differs from the one this run trained on; "
+            "resume with the same --archives, or start a new --out"
+        )
+    model.load_state_dict(ck.model_state)
+    ema.model.load_state_dict(ck.ema_state)
+    t = ck.trainer_state
+    ema.step, ema.last_decay = int(t["ema_step"]), float(t["ema_last_decay"])
+    optimizer.load_state_dict(t["optimizer"])
+    scheduler.load_state_dict(t["scheduler"])
+    torch.set_rng_state(t["rng_cpu"])
+    noise_gen.set_state(t["rng_noise"])
+    say(f"resumed from {path} (epoch {t['epoch']}, step {t['step']})")
+    return int(t["epoch"]), int(t["step"])
+
+
+def _log(path: Path, row: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _duration(s: float) -> str:
+    s = int(max(s, 0))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+__all__ = [
+    "ABLATIONS",
+    "TrainOptions",
+    "TrainResult",
+    "model_config_for",
+    "prepare_data",
+    "split_episodes",
+    "train",
+]
