@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -83,9 +84,9 @@ def _ranges(low: np.ndarray, high: np.ndarray) -> str:
     return f"[{low.min():.4g}, {high.max():.4g}]"
 
 
-def inspect(found: EpisodeSet, out: object = sys.stdout) -> None:
+def inspect(found: EpisodeSet, out: TextIO | None = None) -> None:
     """Print episodes per embodiment, frames, normalisation ranges and rejected archives."""
-    w = out.write  # type: ignore[attr-defined]
+    w = (out or sys.stdout).write
     w(f"{'embodiment':<12}{'episodes':>9}{'frames':>9}{'seconds':>9}\n")
     for emb in (HUMAN, ROBOT):
         eps = found.by_embodiment(emb)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -41,3 +42,9 @@ def human_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert done.returncode == 0, done.stderr
     assert len(find_episodes(root)) == 1
     return root
+
+
+@pytest.fixture
+def make_robot_episode() -> Callable[..., Path]:
+    """write_robot(path, seed, duration_s=4.0) for tests that need their own episodes."""
+    return write_robot
