@@ -351,6 +351,8 @@ def train(options: TrainOptions) -> TrainResult:
                 )
             if world > 1:
                 dist.barrier()
+    if world > 1:
+        dist.destroy_process_group()
     return TrainResult(tc.epochs, step, last, heldout, policy_dir, history)
 
 
