@@ -75,6 +75,7 @@ class TrainOptions:
     ablation: str = "full"
     human_episodes: int | None = None  # use only the first N human episodes (scaling study)
     holdout: int | None = None  # robot episodes held out for evaluation (None: 10%, >= 1)
+    split_seed: int | None = None  # which episodes are held out (default: the config's seed)
     resume: bool = False
     cache_dir: Path | None = None
     strict: bool = False
@@ -184,7 +185,8 @@ def prepare_data(options: TrainOptions, config: RunConfig, rank: int = 0) -> _Da
         raise DatasetError(
             f"no usable {options.task} episodes under {', '.join(map(str, options.archives))}"
         )
-    human, robot, heldout = split_episodes(found, options, config.train.seed)
+    seed = config.train.seed if options.split_seed is None else options.split_seed
+    human, robot, heldout = split_episodes(found, options, seed)
     stats = [fit_normalizer(human + robot).to_dict() if not rank else None]
     if ddp:
         dist.broadcast_object_list(stats, src=0)

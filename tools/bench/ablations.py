@@ -1,0 +1,132 @@
+"""Table 1's ablations on simulated archives: held-out robot action error per variant.
+
+    python -m tools.bench.ablations --archives DIR... [--seeds 3] [--epochs 6] [--config tiny]
+
+Every variant is trained with `uvta-train`'s own loop (training.train) on the same archives
+and the same held-out robot episodes, once per seed, and scored on those episodes by sampling
+action chunks with the EMA weights (training.evaluate). Prints mean +- std over seeds of the
+normalised action error (all 31 dims), the wrist translation error (mm) and the joint error
+(rad), and writes every run's numbers to --report as JSON. The numbers are what they are:
+the task is not tuned to order them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file: put the repository root first
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import numpy as np
+import torch
+
+from training.config import load_config
+from training.train import ABLATIONS, TrainOptions, train
+
+_ORDER = (
+    "full",
+    "no_tactile_prediction",
+    "vision_only",
+    "with_proprio",
+    "human_only",
+    "robot_only",
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Train every variant for every seed and print the table."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--archives", nargs="+", type=Path, required=True)
+    p.add_argument("--task", default="liquid_transfer")
+    p.add_argument("--config", default="tiny")
+    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--holdout", type=int, default=6, help="held-out robot episodes (6)")
+    p.add_argument("--variants", default=",".join(_ORDER), help="comma-separated ablations")
+    p.add_argument(
+        "--single-seed",
+        default="human_only,robot_only",
+        help="variants run with the first seed only",
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--eval-frames", type=int, default=512)
+    p.add_argument("--cache", type=Path, help="processed-episode cache")
+    p.add_argument("--report", type=Path, default=Path("ablations.json"))
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = load_config(args.config)
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in variants if v not in ABLATIONS]
+    if unknown:
+        p.error(f"unknown variant {unknown[0]}; choose from {', '.join(ABLATIONS)}")
+    single = set(args.single_seed.split(","))
+    runs: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="uvta-ablations-") as tmp:
+        for v in variants:
+            for seed in range(1 if v in single else args.seeds):
+                cfg = dataclasses.replace(
+                    base,
+                    train=dataclasses.replace(
+                        base.train, seed=seed, epochs=args.epochs, checkpoint_every=args.epochs
+                    ),
+                )
+                t0 = time.monotonic()
+                result = train(
+                    TrainOptions(
+                        archives=args.archives,
+                        task=args.task,
+                        out=Path(tmp) / f"{v}_{seed}",
+                        config=cfg,
+                        ablation=v,
+                        holdout=args.holdout,
+                        split_seed=0,
+                        cache_dir=args.cache,
+                        eval_frames=args.eval_frames,
+                        log_every=10**9,
+                        say=lambda _m: None,
+                    )
+                )
+                assert result.heldout is not None
+                row = {
+                    "variant": v,
+                    "seed": seed,
+                    **result.heldout.as_dict(),
+                    "final_loss": result.last_loss["loss"],
+                    "minutes": (time.monotonic() - t0) / 60,
+                }
+                runs.append(row)
+                print(
+                    f"{v:<24} seed {seed}: action error {row['normalised_mse']:.4f}, wrist "
+                    f"{row['wrist_mm']:.1f} mm, joints {row['joints_rad']:.4f} rad "
+                    f"({row['minutes']:.1f} min)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    args.report.write_text(json.dumps(runs, indent=1))
+    print(f"\n{args.config} config, {args.epochs} epochs, {args.holdout} held-out robot episodes")
+    print(
+        f"{'variant':<24}{'seeds':>6}{'action error (norm.)':>24}{'wrist mm':>18}{'joints rad':>20}"
+    )
+    for v in variants:
+        rows = [r for r in runs if r["variant"] == v]
+
+        def ms(key: str, digits: int, rows: list[dict] = rows) -> str:
+            x = np.array([r[key] for r in rows])
+            return f"{x.mean():.{digits}f} +- {x.std(ddof=1) if len(x) > 1 else 0.0:.{digits}f}"
+
+        print(
+            f"{v:<24}{len(rows):>6}{ms('normalised_mse', 4):>24}{ms('wrist_mm', 1):>18}"
+            f"{ms('joints_rad', 4):>20}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
