@@ -168,16 +168,36 @@ class EpisodeCache:
 
     # -- use -----------------------------------------------------------------------------------
     def cached(self, archive: Path) -> bool:
-        """Whether `archive` is already processed with these settings."""
-        return (self.directory(archive) / "meta.json").is_file()
+        """Whether `archive` was already processed (or rejected) with these settings."""
+        d = self.directory(archive)
+        return (d / "meta.json").is_file() or _rejected_marker(d).is_file()
 
     def load(self, archive: Path) -> CachedEpisode:
         """The processed episode, processing the archive first when needed.
 
-        Raises capture.archive.ArchiveError (unreadable file) or EpisodeRejected (unusable)."""
+        Raises capture.archive.ArchiveError (unreadable file) or EpisodeRejected (unusable);
+        the verdict is remembered with the content hash, so a rejected archive is not read
+        again until it changes."""
+        from capture.archive import ArchiveError
+        from training.streams import EpisodeRejected
+
+        archive = Path(archive)
         d = self.directory(archive)
+        marker = _rejected_marker(d)
+        if marker.is_file():
+            kind, _, why = marker.read_text().partition("\n")
+            raise (ArchiveError if kind == "archive" else EpisodeRejected)(f"{archive}: {why}")
         if not (d / "meta.json").is_file():
-            self._process(Path(archive), d)
+            try:
+                self._process(archive, d)
+            except (ArchiveError, EpisodeRejected) as e:
+                why = str(e).removeprefix(f"{archive}: ")
+                kind = "archive" if isinstance(e, ArchiveError) else "episode"
+                self.root.mkdir(parents=True, exist_ok=True)
+                tmp = marker.with_name(f".{marker.name}.{os.getpid()}")
+                tmp.write_text(f"{kind}\n{why}")
+                os.replace(tmp, marker)
+                raise
         meta = json.loads((d / "meta.json").read_text())
         arrays = {n: np.load(d / f"{n}.npy", mmap_mode="r") for n in ARRAYS}
         return CachedEpisode(d, meta, arrays)
@@ -221,6 +241,10 @@ class EpisodeCache:
                     raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _rejected_marker(directory: Path) -> Path:
+    return directory.with_name(directory.name + ".rejected")
 
 
 def _read_json(path: Path) -> dict[str, Any]:

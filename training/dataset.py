@@ -126,7 +126,11 @@ def load_episodes(
     for p in paths:
         if p in skip:
             continue
-        ep = cache.load(p)
+        try:
+            ep = cache.load(p)
+        except (ArchiveError, EpisodeRejected) as e:  # rejected on an earlier run
+            reject(p, str(e))
+            continue
         if task is not None and ep.meta.get("task") != task:
             other += 1
             continue

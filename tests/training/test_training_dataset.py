@@ -88,6 +88,11 @@ def test_unusable_archives_are_skipped_with_the_file_and_reason(
     assert "shorter than one chunk" in why["short.mcap"]
     assert all(str(bad) in r for r in why.values())
     assert sum("warning: skipping" in line for line in lines) == 4
+    # the verdicts are remembered with the content hash: not read again, still reported
+    again: list[str] = []
+    second = load_episodes([bad], _cache(tmp_path), progress=again.append)
+    assert not any("processing" in line for line in again)
+    assert {r.path.name: r.reason for r in second.rejected} == why
     with pytest.raises(DatasetError, match="--strict"):
         load_episodes([bad], _cache(tmp_path), strict=True, progress=lines.append)
 
