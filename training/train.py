@@ -28,14 +28,6 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from training.cache import CachedEpisode, EpisodeCache
-from training.checkpoint import (
-    CHECKPOINTS,
-    POLICY,
-    CheckpointError,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-)
 from training.config import RunConfig
 from training.dataset import (
     DatasetError,
@@ -50,6 +42,7 @@ from training.evaluate import ActionError, heldout_action_error
 from training.frames import FrameConfig
 from training.model import UVTAPolicy
 from training.normalizer import Normalizer
+from training.run_state import RunState, resume_run, save_run
 from training.sampler import BalancedSampler
 from training.streams import HUMAN, ROBOT
 
@@ -274,11 +267,11 @@ def train(options: TrainOptions) -> TrainResult:
         optimizer, _lr_lambda(min(tc.lr_warmup_steps, max(1, total_steps // 10)), total_steps)
     )
     noise_gen = torch.Generator(device=device).manual_seed(tc.seed * 1000 + rank)
+    state = RunState(model, ema, optimizer, scheduler, noise_gen)
     start_epoch, step = 0, 0
     if options.resume:
-        start_epoch, step = _resume(
-            options.out, model, ema, optimizer, scheduler, noise_gen, data.manifest, device, say
-        )
+        start_epoch, step, path = resume_run(options.out, data.manifest, state)
+        say(f"resumed from {path} (epoch {start_epoch}, step {step})")
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
@@ -338,19 +331,10 @@ def train(options: TrainOptions) -> TrainResult:
                 }
                 history.append(row)
                 _log(log_path, row)
-                policy_dir = _save(
-                    options.out,
-                    config,
-                    data,
-                    model,
-                    ema,
-                    optimizer,
-                    scheduler,
-                    noise_gen,
-                    done,
-                    step,
-                    say,
+                ckpt, policy_dir = save_run(
+                    options.out, config, data.normalizer, data.manifest, state, done, step
                 )
+                say(f"saved {ckpt} and the EMA policy {policy_dir}")
             if world > 1:
                 dist.barrier()
     if world > 1:
@@ -387,80 +371,6 @@ def _evaluate(
         f"wrist {err.wrist_mm:.1f} mm, joints {err.joints_rad:.3f} rad over {err.frames} frames"
     )
     return err
-
-
-def _save(
-    out: Path,
-    config: RunConfig,
-    data: _Data,
-    model: UVTAPolicy,
-    ema: EMA,
-    optimizer: torch.optim.Optimizer,
-    scheduler: Any,
-    noise_gen: torch.Generator,
-    epoch: int,
-    step: int,
-    say: Callable,
-) -> Path:
-    trainer = {
-        "epoch": epoch,
-        "step": step,
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "ema_step": ema.step,
-        "ema_last_decay": ema.last_decay,
-        "rng_cpu": torch.get_rng_state(),
-        "rng_noise": noise_gen.get_state(),
-    }
-    ckpt = save_checkpoint(
-        out / CHECKPOINTS / f"epoch_{epoch:04d}",
-        config,
-        data.normalizer,
-        data.manifest,
-        ema.model.state_dict(),
-        model.state_dict(),
-        trainer,
-    )
-    policy = save_checkpoint(
-        out / POLICY, config, data.normalizer, data.manifest, ema.model.state_dict()
-    )
-    say(f"saved {ckpt} and the EMA policy {policy}")
-    return policy
-
-
-def _resume(
-    out: Path,
-    model: UVTAPolicy,
-    ema: EMA,
-    optimizer: torch.optim.Optimizer,
-    scheduler: Any,
-    noise_gen: torch.Generator,
-    manifest: dict[str, Any],
-    device: torch.device,
-    say: Callable,
-) -> tuple[int, int]:
-    path = latest_checkpoint(out)
-    if path is None:
-        raise CheckpointError(f"--resume: no checkpoint under {out / CHECKPOINTS}")
-    ck = load_checkpoint(path)
-    if ck.model_state is None or ck.trainer_state is None:
-        raise CheckpointError(f"{path}: has no training state to resume from")
-    digests = sorted(r["digest"] + r["split"] for r in manifest["episodes"])
-    if digests != sorted(r["digest"] + r["split"] for r in ck.manifest["episodes"]):
-        raise CheckpointError(
-            f"{path}: the dataset differs from the one this run trained on; "
-            "resume with the same --archives, or start a new --out"
-        )
-    model.load_state_dict(ck.model_state)
-    ema.model.load_state_dict(ck.ema_state)
-    t = ck.trainer_state
-    ema.step, ema.last_decay = int(t["ema_step"]), float(t["ema_last_decay"])
-    optimizer.load_state_dict(t["optimizer"])
-    scheduler.load_state_dict(t["scheduler"])
-    torch.set_rng_state(t["rng_cpu"])
-    noise_gen.set_state(t["rng_noise"])
-    say(f"resumed from {path} (epoch {t['epoch']}, step {t['step']})")
-    return int(t["epoch"]), int(t["step"])
 
 
 def _log(path: Path, row: dict[str, Any]) -> None:

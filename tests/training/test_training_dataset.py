@@ -18,6 +18,9 @@ from training.cli import inspect, main
 from training.dataset import DatasetError, UVTADataset, fit_normalizer, load_episodes
 from training.sampler import BalancedSampler
 
+# Recording the simulated human episode and training take minutes on a busy 2-core machine.
+pytestmark = pytest.mark.timeout(900)
+
 SMALL = 32  # image size for these tests
 
 

@@ -13,6 +13,9 @@ from training.frames import EpisodeFrames, FrameConfig, episode_frames
 from training.rotation import anchor_targets
 from training.streams import EpisodeStreams, Stream, read_streams
 
+# Recording the simulated human episode and training take minutes on a busy 2-core machine.
+pytestmark = pytest.mark.timeout(900)
+
 STEP_NS = 1e9 / 30
 # The recordings come from the real drivers on a shared test machine, where a busy moment can
 # delay a stream by a few frames; the archive tests accept that, the synthetic ones test the

@@ -17,6 +17,9 @@ from training.checkpoint import load_checkpoint
 from training.config import load_config
 from training.train import ABLATIONS, TrainOptions, train
 
+# Recording the simulated human episode and training take minutes on a busy 2-core machine.
+pytestmark = pytest.mark.timeout(900)
+
 
 def _options(
     archives: list[Path], out: Path, cache: Path, **train_overrides: object

@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="liquid_transfer")
     p.add_argument("--config", default="tiny")
     p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--lr", type=float, help="override the config's learning rate")
+    p.add_argument("--batch-size", type=int, help="override the config's batch size")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--holdout", type=int, default=6, help="held-out robot episodes (6)")
     p.add_argument("--variants", default=",".join(_ORDER), help="comma-separated ablations")
@@ -62,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     base = load_config(args.config)
+    overrides = {k: v for k, v in (("lr", args.lr), ("batch_size", args.batch_size)) if v}
+    base = dataclasses.replace(base, train=dataclasses.replace(base.train, **overrides))
     variants = [v for v in args.variants.split(",") if v]
     unknown = [v for v in variants if v not in ABLATIONS]
     if unknown:
@@ -110,7 +114,10 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
     args.report.write_text(json.dumps(runs, indent=1))
-    print(f"\n{args.config} config, {args.epochs} epochs, {args.holdout} held-out robot episodes")
+    print(
+        f"\n{args.config} config, {args.epochs} epochs, lr {base.train.lr:g}, batch "
+        f"{base.train.batch_size}, {args.holdout} held-out robot episodes"
+    )
     print(
         f"{'variant':<24}{'seeds':>6}{'action error (norm.)':>24}{'wrist mm':>18}{'joints rad':>20}"
     )
