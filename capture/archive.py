@@ -58,8 +58,10 @@ _TRACKER_SCHEMAS = (
 )
 SESSION, CALIBRATION, SUMMARY = "uvta.session", "uvta.calibration", "uvta.summary"
 _SKIPPED_SUFFIXES = (".unfinished", ".discarded", ".repairing")
-# What a damaged file makes the mcap reader, the decompressor or protobuf raise.
-_DAMAGE = (McapError, DecodeError, ZstdError, ValueError, KeyError, struct.error, EOFError)
+# What a damaged file makes the mcap reader, the decompressor or protobuf raise (TypeError:
+# a damaged schema record that protobuf cannot build into its descriptor pool).
+_DAMAGE = (McapError, DecodeError, ZstdError, ValueError, KeyError, TypeError, struct.error,
+           EOFError)  # fmt: skip
 
 
 class ArchiveError(Exception):

@@ -231,7 +231,7 @@ class Scene:
     def _build_cycle(self, k: int) -> Cycle:
         # Per-cycle draws come from their own stream so that every process (each emulator
         # builds its own Scene) agrees on cycle k without replaying cycles 0..k-1.
-        rng = np.random.default_rng([self.config.seed, k, 7])
+        rng = np.random.default_rng([self.config.seed, k % (1 << 32), 7])  # k < 0 before t0
         full = bool(rng.random() < 0.5) if self.config.full is None else self.config.full
         if k == 0 and self.config.full is None and not self.config.fixed_layout:
             full = True  # the first cycle of every run pours: a recognisable demonstration

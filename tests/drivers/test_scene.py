@@ -125,3 +125,8 @@ def test_human_cycles_vary_the_scene_and_robot_ones_do_not() -> None:
     assert robot.glove == "robot" and np.allclose(
         robot.wrist_pose(0.0), robot.wrist_pose(8.0), atol=0.02
     )
+
+
+def test_times_before_the_scene_clock_starts_are_valid() -> None:
+    s = Scene(SceneConfig(seed=3))
+    assert s.fsr_counts(-0.4).shape == (20,) and s.wrist_pose(-8.5).shape == (4, 4)
