@@ -13,13 +13,28 @@ import fcntl
 import os
 import struct
 import time
-from collections.abc import Iterator
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+)
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -32,6 +47,32 @@ LIBRARY = "uvta-capture"
 
 class EpisodeWriteError(OSError):
     """Writing the episode file failed (disk full, device gone): what was flushed is kept."""
+
+
+class _FdStream:
+    """The MCAP writer's output: unbuffered writes to the file descriptor.
+
+    Nothing is held in a Python buffer, so after a failed write the file holds exactly what
+    reached the kernel and `salvage` can cut it back to a record boundary.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.pos = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.fd, view)
+            self.pos += n
+            view = view[n:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
 
 
 @dataclass(frozen=True)
@@ -50,14 +91,20 @@ class EpisodeWriter:
         self.path = Path(path)
         self.config = config or EpisodeFileConfig()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "xb")  # never overwrite an episode  # noqa: SIM115
+        # never overwrite an episode; unbuffered (see _FdStream)
+        self._file = open(self.path, "x+b", buffering=0)  # noqa: SIM115
         fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        self._stream = _FdStream(self._file.fileno())
         compression = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
             "none": CompressionType.NONE,
         }[self.config.compression]
-        self._mcap = Writer(self._file, chunk_size=self.config.chunk_size, compression=compression)
+        self._mcap = Writer(
+            self._stream,  # type: ignore[arg-type]
+            chunk_size=self.config.chunk_size,
+            compression=compression,
+        )
         self._mcap.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -65,6 +112,11 @@ class EpisodeWriter:
         self._last_flush = time.monotonic()
         self.messages = 0
         self.closed = False
+        # Offsets up to which the file is complete records on disk (after each fsync), newest
+        # last; `on_durable(offset)` is told of each new one.
+        self.durable: list[int] = []
+        self.on_durable: Callable[[int], None] | None = None
+        self._registered: list[Schema | Channel] = []
         self._sync()  # header on disk before the first sample
 
     def channel(
@@ -75,16 +127,18 @@ class EpisodeWriter:
             return self._channels[topic]
         name = message_class.DESCRIPTOR.full_name
         if name not in self._schemas:
-            self._schemas[name] = self._mcap.register_schema(
-                name=name,
-                encoding=SchemaEncoding.Protobuf,
-                data=file_descriptor_set(message_class),
-            )
+            data = file_descriptor_set(message_class)
+            sid = self._mcap.register_schema(name=name, encoding=SchemaEncoding.Protobuf, data=data)
+            self._schemas[name] = sid
+            self._registered.append(Schema(sid, data, SchemaEncoding.Protobuf, name))
         cid = self._mcap.register_channel(
             topic=topic,
             message_encoding=MessageEncoding.Protobuf,
             schema_id=self._schemas[name],
             metadata=metadata or {},
+        )
+        self._registered.append(
+            Channel(cid, topic, MessageEncoding.Protobuf, dict(metadata or {}), self._schemas[name])
         )
         self._channels[topic] = cid
         return cid
@@ -137,19 +191,51 @@ class EpisodeWriter:
         except OSError as e:
             raise EpisodeWriteError(e.errno, f"writing {self.path}: {e.strerror}") from e
         self._last_flush = time.monotonic()
+        offset = self._stream.tell()
+        if not self.durable or self.durable[-1] != offset:
+            self.durable = [*self.durable[-7:], offset]
+            if self.on_durable is not None:
+                self.on_durable(offset)
+
+    def salvage(self, metadata_at: Callable[[int], dict[str, dict[str, str]]]) -> int:
+        """Finish the file in place after a write error (disk full): a valid episode of what
+        reached the disk.
+
+        The file is cut back to its newest durable offset, and the metadata records
+        `metadata_at(offset)` gives, an index and a footer are appended. If even that does not
+        fit, it falls back to older durable offsets (dropping a second each time). Returns the
+        offset the data ends at; raises EpisodeWriteError if nothing fits.
+        """
+        self.closed = True
+        fd, last_error = self._file.fileno(), None
+        try:
+            for offset in reversed(self.durable):
+                try:
+                    os.ftruncate(fd, offset)
+                    _finish_in_place(fd, offset, self._registered, metadata_at(offset))
+                    os.fsync(fd)
+                    return offset
+                except OSError as e:
+                    last_error = e
+            err = last_error or OSError(0, "nothing durable")
+            raise EpisodeWriteError(err.errno, f"finishing {self.path}: {err.strerror}")
+        finally:
+            with contextlib.suppress(OSError):
+                self._file.close()
 
     def close(self) -> None:
-        """Write the summary and index, fsync and release the file; safe twice."""
+        """Write the summary and index, fsync and release the file; safe twice.
+
+        On failure the file stays open for `salvage`."""
         if self.closed:
             return
-        self.closed = True
         try:
             self._mcap.finish()
             os.fsync(self._file.fileno())
         except OSError as e:
             raise EpisodeWriteError(e.errno, f"finishing {self.path}: {e.strerror}") from e
-        finally:
-            self._file.close()
+        self.closed = True
+        self._file.close()
 
     def abandon(self) -> None:
         """Release the file without a summary (after a write error): repair finishes it."""
@@ -157,6 +243,81 @@ class EpisodeWriter:
             self.closed = True
             with contextlib.suppress(OSError):
                 self._file.close()
+
+
+def _finish_in_place(
+    fd: int,
+    end: int,
+    registered: list[Schema | Channel],
+    metadata: dict[str, dict[str, str]],
+) -> None:
+    """Append metadata records, a summary section (schemas, channels, statistics and the
+    indexes of the records in the file's first `end` bytes) and the footer at `end`."""
+    chunks, metas, attachments = [], [], []
+    counts: dict[int, int] = {}
+    times: list[int] = []
+    pos = len(MAGIC)
+    while pos + 9 <= end:
+        op, length = struct.unpack("<BQ", os.pread(fd, 9, pos))
+        nxt = pos + 9 + length
+        if nxt > end:
+            break
+        if op == Opcode.CHUNK:
+            t0, t1, usize = struct.unpack("<QQQ", os.pread(fd, 24, pos + 9))
+            (clen,) = struct.unpack("<I", os.pread(fd, 4, pos + 9 + 28))
+            compression = os.pread(fd, clen, pos + 9 + 32).decode()
+            (csize,) = struct.unpack("<Q", os.pread(fd, 8, pos + 9 + 32 + clen))
+            chunks.append(ChunkIndex(0, pos, compression, csize, t1, 0, {}, t0, usize))
+            chunks[-1].chunk_length = 9 + length
+            times += [t0, t1]
+        elif op == Opcode.MESSAGE_INDEX and chunks:
+            channel, nbytes = struct.unpack("<HI", os.pread(fd, 6, pos + 9))
+            chunks[-1].message_index_offsets[channel] = pos
+            chunks[-1].message_index_length = nxt - (min(chunks[-1].message_index_offsets.values()))
+            counts[channel] = counts.get(channel, 0) + nbytes // 16
+        elif op == Opcode.METADATA:
+            (n,) = struct.unpack("<I", os.pread(fd, 4, pos + 9))
+            metas.append(MetadataIndex(pos, 9 + length, os.pread(fd, n, pos + 13).decode()))
+        elif op == Opcode.ATTACHMENT:
+            log_t, create_t, n = struct.unpack("<QQI", os.pread(fd, 20, pos + 9))
+            name = os.pread(fd, n, pos + 29).decode()
+            (m,) = struct.unpack("<I", os.pread(fd, 4, pos + 29 + n))
+            media = os.pread(fd, m, pos + 33 + n).decode()
+            (size,) = struct.unpack("<Q", os.pread(fd, 8, pos + 33 + n + m))
+            attachments.append(AttachmentIndex(pos, 9 + length, log_t, create_t, size, name, media))
+        pos = nxt
+    b = RecordBuilder()
+    for name, data in metadata.items():
+        offset = pos + b.count
+        Metadata(name=name, metadata=data).write(b)
+        metas.append(MetadataIndex(offset, pos + b.count - offset, name))
+    DataEnd(0).write(b)
+    summary_start = pos + b.count
+    data = b.end()
+    schemas = [r for r in registered if isinstance(r, Schema)]
+    channels = [r for r in registered if isinstance(r, Channel)]
+    stats = Statistics(
+        attachment_count=len(attachments),
+        channel_count=len(channels),
+        channel_message_counts=counts,
+        chunk_count=len(chunks),
+        message_count=sum(counts.values()),
+        message_end_time=max(times, default=0),
+        message_start_time=min(times, default=0),
+        metadata_count=len(metas),
+        schema_count=len(schemas),
+    )
+    for record in [*schemas, *channels, stats, *metas, *attachments, *chunks]:
+        record.write(b)
+    summary = b.end()
+    crc = zlib.crc32(summary)
+    crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, 0), crc)
+    Footer(summary_start=summary_start, summary_offset_start=0, summary_crc=crc).write(b)
+    tail = data + summary + b.end() + MAGIC
+    view = memoryview(tail)
+    while view:
+        n = os.pwrite(fd, view, end + len(tail) - len(view))
+        view = view[n:]
 
 
 def is_finished(path: Path) -> bool:

@@ -10,6 +10,8 @@ an episode is as well timed as the rest.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import json
 import logging
 import queue
 import threading
@@ -24,7 +26,15 @@ from capture.clock import CaptureClock, ClockConfig
 from capture.episode import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 from capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
 from capture.retarget import messages as retarget_messages
-from capture.schema import DeviceHealth, Diagnostics, KeyValue, PosesInFrame, SharpaJoints, set_time
+from capture.schema import (
+    DeviceHealth,
+    Diagnostics,
+    FaultWindowMsg,
+    KeyValue,
+    PosesInFrame,
+    SharpaJoints,
+    set_time,
+)
 from capture.topics import DIAGNOSTICS, MessageBuilder
 from drivers.base import Device, ExoReading, Health, Sample, TrackerPose
 
@@ -33,6 +43,164 @@ log = logging.getLogger(__name__)
 _DIAG_INTERVAL_NS = 1_000_000_000
 _IDLE_NS = 100_000_000  # no sample for this long: the writer is not behind anything
 _STOP_WAIT_S = 20.0  # how long stopping an episode waits for a writer that fell behind
+_POLL_NS = 100_000_000  # device health is looked at this often while recording
+_MERGE_NS = 500_000_000  # losses of one stream closer than this are one fault window
+_SILENCE_NS = 250_000_000  # no sample for this long (and 10 periods) is a loss of data
+_PROBLEM_RECENT_NS = 2_000_000_000  # a device message this recent explains a new loss
+_DEVICE_FAULT_NS = 500_000_000  # a device unwell this long degrades the episode
+
+
+@dataclass
+class FaultWindow:
+    """One stretch of an episode in which data went missing or a device was unwell.
+
+    kind "samples": a sample stream had gaps (`lost` samples by its sequence numbers) or went
+    silent; times are the capture times of the samples either side (epoch ns). kind "device":
+    the device reported a state other than running, or a problem message while running (bus
+    error frames, a truncated JPEG). kind "recorder": the recorder itself could not write what
+    it received (disk full, fell behind).
+    """
+
+    id: int
+    stream: str
+    kind: str
+    start_ns: int
+    end_ns: int
+    lost: int = 0
+    state: str = ""
+    message: str = ""
+    corrupt: int = 0
+    gaps: int = 0
+    open: bool = True
+    dirty: bool = field(default=True, repr=False, compare=False)
+
+    @property
+    def duration_s(self) -> float:
+        return max(0, self.end_ns - self.start_ns) / 1e9
+
+    def degrades(self) -> bool:
+        """Whether data is missing because of it."""
+        if self.kind != "device":
+            return True
+        if self.state == "running":  # a device note (bus errors, a bad frame): no data missing
+            return False
+        return self.open or self.end_ns - self.start_ns >= _DEVICE_FAULT_NS
+
+    def line(self, episode_start_ns: int) -> str:
+        """One line for the summary: what, when (from the episode start), how many."""
+        when = f"{self.duration_s:.2f} s from +{(self.start_ns - episode_start_ns) / 1e9:.2f} s"
+        why = f" ({self.message})" if self.message else ""
+        if self.kind == "samples":
+            what = f"{self.lost} samples lost" if self.lost else "no samples"
+            corrupt = f", {self.corrupt} corrupt frames" if self.corrupt else ""
+            return f"{self.stream}: {what} in {when}{corrupt}{why}"
+        if self.kind == "device":
+            return f"{self.stream}: {self.state} for {when}{why}"
+        return f"{self.stream}: {self.message} ({self.lost} samples not written, {when})"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            k: v for k, v in dataclasses.asdict(self).items() if k not in ("dirty", "open", "gaps")
+        }
+
+    def to_message(self) -> Any:
+        m = FaultWindowMsg(
+            id=self.id, stream=self.stream, kind=self.kind, lost=self.lost, state=self.state,
+            message=self.message, corrupt=self.corrupt, open=self.open,
+        )  # fmt: skip
+        set_time(m.start, self.start_ns)
+        set_time(m.end, self.end_ns)
+        return m
+
+
+class _StreamWatch:
+    """Sequence and capture-time continuity of one sample stream."""
+
+    __slots__ = ("capture", "period", "seq")
+
+    def __init__(self) -> None:
+        self.seq: int | None = None
+        self.capture = 0  # epoch ns of the newest sample
+        self.period: float | None = None  # typical capture interval, ns
+
+    def update(self, seq: int, capture: int) -> tuple[int, int] | None:
+        """(samples missing before this one, capture time of the one before) on a loss."""
+        if self.seq is None:
+            self.seq, self.capture = seq, capture
+            return None
+        if seq <= self.seq:  # repeated or out of order: no loss, no progress
+            return None
+        gap, dt, before = seq - self.seq - 1, capture - self.capture, self.capture
+        if not gap and 0 < dt < 1e9:
+            self.period = dt if self.period is None else 0.98 * self.period + 0.02 * dt
+        self.seq, self.capture = seq, max(capture, self.capture)
+        silent = dt > max(_SILENCE_NS, 10 * (self.period or 0))
+        return (gap, before) if gap > 0 or silent else None
+
+
+class _Faults:
+    """The fault windows of one episode."""
+
+    def __init__(self) -> None:
+        self.windows: list[FaultWindow] = []
+        self._open: dict[tuple[str, str], FaultWindow] = {}
+
+    def _new(self, stream: str, kind: str, start: int, end: int, **kw: Any) -> FaultWindow:
+        w = FaultWindow(len(self.windows) + 1, stream, kind, start, end, **kw)
+        self.windows.append(w)
+        self._open[(kind, stream)] = w
+        return w
+
+    def samples(self, stream: str, lost: int, start: int, end: int, message: str) -> None:
+        w = self._open.get(("samples", stream))
+        if w is not None and start - w.end_ns <= _MERGE_NS:
+            w.end_ns, w.lost, w.gaps, w.dirty = max(w.end_ns, end), w.lost + lost, w.gaps + 1, True
+            w.message = w.message or message
+            return
+        if w is not None:
+            self.close(w, w.end_ns)
+        self._new(stream, "samples", start, end, lost=lost, message=message, gaps=1)
+
+    def device(self, stream: str, state: str, message: str, now: int) -> None:
+        w = self._open.get(("device", stream))
+        if w is None:
+            self._new(stream, "device", now, now, state=state, message=message)
+            return
+        w.end_ns, w.dirty = now, True
+        w.message = w.message or message
+        if _STATE_RANK.get(state, 1) > _STATE_RANK.get(w.state, 1):
+            w.state = state
+
+    def recorder(self, message: str, now: int, lost: int = 0) -> FaultWindow:
+        return self._new("recorder", "recorder", now, now, message=message, lost=lost)
+
+    def get(self, kind: str, stream: str) -> FaultWindow | None:
+        return self._open.get((kind, stream))
+
+    def close(self, w: FaultWindow, end: int) -> None:
+        if self._open.get((w.kind, w.stream)) is w:
+            del self._open[(w.kind, w.stream)]
+        w.end_ns, w.open, w.dirty = max(w.end_ns, end), False, True
+
+    def reopen(self, w: FaultWindow, now: int) -> None:
+        w.open, w.end_ns, w.dirty = True, max(w.end_ns, now), True
+        self._open[(w.kind, w.stream)] = w
+
+    def close_all(self, end: int) -> None:
+        for w in list(self._open.values()):
+            self.close(w, w.end_ns if w.kind == "samples" else end)
+
+    def open_windows(self) -> list[FaultWindow]:
+        return list(self._open.values())
+
+    def take_dirty(self) -> list[FaultWindow]:
+        out = [w for w in self.windows if w.dirty]
+        for w in out:
+            w.dirty = False
+        return out
+
+
+_STATE_RANK = {"running": 0, "degraded": 1, "reconnecting": 2, "stopped": 2, "failed": 3}
 
 
 @dataclass
@@ -56,6 +224,8 @@ class EpisodeSummary:
     degraded: bool
     file_bytes: int
     write_error: str = ""
+    faults: list[FaultWindow] = field(default_factory=list)  # what was lost, when, how much
+    started_ns: int = 0  # epoch ns the episode opened
 
     def as_metadata(self) -> dict[str, str]:
         """Flat string map for the MCAP metadata record."""
@@ -63,11 +233,16 @@ class EpisodeSummary:
             "duration_s": f"{self.duration_s:.3f}",
             "degraded": str(self.degraded).lower(),
             "problems": " | ".join(self.problems),
+            "start_ns": str(self.started_ns),
         }
         for name, s in self.streams.items():
             out[f"samples.{name}"] = str(s.samples)
         for name, n in self.drops.items():
             out[f"drops.{name}"] = str(n)
+        out["faults.count"] = str(len(self.faults))
+        out["faults"] = json.dumps([w.as_dict() for w in self.faults], separators=(",", ":"))
+        if self.write_error:
+            out["write_error"] = self.write_error
         return out
 
 
@@ -79,6 +254,11 @@ class _Open:
     streams: dict[str, StreamStats] = field(default_factory=lambda: defaultdict(StreamStats))
     problems: list[str] = field(default_factory=list)
     error: str = ""
+    faults: _Faults = field(default_factory=_Faults)
+    # per durable file offset: the stream counts the file holds up to it
+    durable: dict[int, dict[str, StreamStats]] = field(default_factory=dict)
+    salvaged: dict[str, StreamStats] | None = None  # what the file kept after a write error
+    crc: dict[str, int] = field(default_factory=dict)  # device CRC errors at the last poll
 
 
 class Recorder:
@@ -114,6 +294,10 @@ class Recorder:
         self.sample_errors = 0  # samples the writer failed on (logged, episode degraded)
         self._urgent: _Call | None = None  # work that may not wait for the backlog
         self._urgent_skipped = 0
+        self._watch: dict[str, _StreamWatch] = {}
+        self._device_of: dict[str, str] = {}  # sample stream -> device stream
+        self._problem: dict[str, tuple[int, str]] = {}  # device -> (epoch ns, last message)
+        self._prev_health: dict[str, Health] = {}
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -168,8 +352,18 @@ class Recorder:
             writer.channel(FINGERTIPS, PosesInFrame, DERIVED_METADATA)
             writer.channel(SHARPA_JOINTS, SharpaJoints, DERIVED_METADATA)
         health = {d.stream: d.health() for d in self.devices}
+        ep = _Open(writer=writer, start_ns=now, health_at_start=health)
+        ep.crc = {name: h.crc_errors for name, h in health.items()}
+        ep.durable = {offset: {} for offset in writer.durable[-1:]}
+
+        def durable(offset: int) -> None:  # keep the last few: salvage may go back that far
+            ep.durable[offset] = {k: dataclasses.replace(v) for k, v in ep.streams.items()}
+            while len(ep.durable) > 10:
+                del ep.durable[next(iter(ep.durable))]
+
+        writer.on_durable = durable
         with self._lock:
-            self._episode = _Open(writer=writer, start_ns=now, health_at_start=health)
+            self._episode = ep
 
     def stop_episode(self, wait_s: float = _STOP_WAIT_S) -> EpisodeSummary:
         """Close the open episode after everything already received is written.
@@ -200,36 +394,54 @@ class Recorder:
             ep, self._episode = self._episode, None
         if ep is None:
             raise RuntimeError("no episode is being recorded")
-        drops, problems = self._device_report(ep)
-        problems = ep.problems + problems
+        now = self.now_ns()
         if self._urgent_skipped:
-            problems.append(
+            ep.faults.recorder(
                 f"recorder fell behind: the last {self._urgent_skipped} samples received "
-                "were not written"
+                "were not written",
+                now,
+                self._urgent_skipped,
             )
             self._urgent_skipped = 0
-        streams = dict(ep.streams)
-        summary = EpisodeSummary(
+        if not ep.error:
+            self._poll_devices(ep, time.monotonic_ns())
+        ep.faults.close_all(now)
+        if not ep.error:
+            with contextlib.suppress(EpisodeWriteError):  # a failing file: reported below
+                self._write_diagnostics(ep, time.monotonic_ns(), self._prev_health)
+        summary = self._summary(ep, now)
+        if not ep.error:
+            try:
+                ep.writer.add_metadata("uvta.summary", summary.as_metadata())
+                ep.writer.close()
+            except EpisodeWriteError as e:
+                self._fail(ep, e)
+                summary = self._summary(ep, now)
+        if not ep.writer.closed:  # a file that could not even be salvaged: repair finds it
+            ep.writer.abandon()
+        with contextlib.suppress(OSError):
+            summary.file_bytes = ep.writer.path.stat().st_size
+        return summary
+
+    def _summary(self, ep: _Open, now: int) -> EpisodeSummary:
+        """The episode's summary as of `now` (epoch ns); after a write error, of the file."""
+        drops, problems = self._device_report(ep)
+        faults = ep.faults.windows
+        lines = [w.line(ep.start_ns) for w in faults if w.degrades()]
+        problems = ep.problems + lines + problems
+        streams = dict(ep.streams) if ep.salvaged is None else dict(ep.salvaged)
+        return EpisodeSummary(
             path=ep.writer.path,
-            duration_s=(self.now_ns() - ep.start_ns) / 1e9,
+            duration_s=(now - ep.start_ns) / 1e9,
             streams=streams,
             drops=drops,
             problems=problems,
             degraded=bool(problems) or any(drops.values()) or bool(ep.error),
             file_bytes=0,
             write_error=ep.error,
+            faults=list(faults),
+            started_ns=ep.start_ns,
         )
-        try:
-            if not ep.error:
-                ep.writer.add_metadata("uvta.summary", summary.as_metadata())
-            ep.writer.close()
-        except EpisodeWriteError as e:
-            summary.write_error = summary.write_error or str(e)
-            summary.degraded = True
-            ep.writer.abandon()
-        with contextlib.suppress(OSError):
-            summary.file_bytes = ep.writer.path.stat().st_size
-        return summary
 
     def drain(self, timeout_s: float = 10.0) -> None:
         """Wait until the writer has handled everything enqueued so far."""
@@ -279,7 +491,7 @@ class Recorder:
     def _run(self) -> None:
         t_cpu = time.thread_time()
         next_diag = time.monotonic_ns() + _DIAG_INTERVAL_NS
-        prev_health: dict[str, Health] = {}
+        next_poll = 0
         while True:
             urgent, self._urgent = self._urgent, None
             if urgent is not None and not urgent.done.is_set():
@@ -305,8 +517,11 @@ class Recorder:
                 self._write_retargeted(ep)
             if ep is not None and not ep.error:
                 try:
+                    if now >= next_poll:
+                        next_poll = now + _POLL_NS
+                        self._poll_devices(ep, now)
                     if now >= next_diag:
-                        prev_health = self._write_diagnostics(ep, now, prev_health)
+                        self._prev_health = self._write_diagnostics(ep, now, self._prev_health)
                     ep.writer.maybe_flush()
                 except EpisodeWriteError as e:
                     self._fail(ep, e)
@@ -326,22 +541,32 @@ class Recorder:
             and isinstance(sample.payload, ExoReading)
         ):
             self.retargeter.submit(sample, capture)
+        watch = self._watch.get(sample.stream)
+        if watch is None:
+            watch = self._watch[sample.stream] = _StreamWatch()
+        loss = watch.update(sample.seq, capture)
+        if ep is not None and loss is not None and loss[1] >= ep.start_ns:
+            self._lost(ep, sample.stream, loss[0], loss[1], capture)
         if ep is None or ep.error:
             if isinstance(sample.payload, TrackerPose):  # keep the /tf state current
                 for _ in self.builder.build(sample, capture):
                     pass
+            if ep is not None and ep.error:
+                w = ep.faults.get("recorder", "recorder")
+                if w is not None:
+                    w.lost, w.end_ns = w.lost + 1, max(w.end_ns, capture)
             return
         arrival = sample.host_arrival_ns + self.epoch_offset_ns
+        # counted first: a write may flush, and the durable counts must include this sample
+        st = ep.streams[sample.stream]
+        st.samples += 1
+        st.first_ns = capture if st.first_ns is None else st.first_ns
+        st.last_ns = capture
         try:
             for out in self.builder.build(sample, capture):
                 ep.writer.write(out.topic, out.message, arrival, capture)
         except EpisodeWriteError as e:
             self._fail(ep, e)
-            return
-        st = ep.streams[sample.stream]
-        st.samples += 1
-        st.first_ns = capture if st.first_ns is None else st.first_ns
-        st.last_ns = capture
 
     def _write_retargeted(self, ep: _Open | None) -> None:
         results = self.retargeter.drain()  # type: ignore[union-attr]
@@ -366,9 +591,64 @@ class Recorder:
             ep.problems.append(problem)
 
     def _fail(self, ep: _Open, e: EpisodeWriteError) -> None:
+        """A write failed (disk full): stop writing, finish the file with what reached the
+        disk, and count everything after it as not written."""
+        if ep.error:
+            return
         ep.error = str(e)
-        ep.problems.append(f"file write failed, recording stopped: {e}")
-        log.error("%s", e)
+        now = self.now_ns()
+        log.error("%s: recording to this file stopped", e)
+        received = sum(s.samples for s in ep.streams.values())
+        w = ep.faults.recorder(f"file write failed, recording stopped: {e}", now)
+
+        def metadata_at(offset: int) -> dict[str, dict[str, str]]:
+            kept = ep.durable.get(offset, {})
+            ep.salvaged = kept
+            last = max((s.last_ns or 0 for s in kept.values()), default=0) or ep.start_ns
+            w.start_ns, w.lost = last, received - sum(s.samples for s in kept.values())
+            ep.faults.close_all(now)
+            return {"uvta.summary": self._summary(ep, now).as_metadata()}
+
+        try:
+            ep.writer.salvage(metadata_at)
+        except EpisodeWriteError as e2:
+            ep.problems.append(f"the file could not be finished ({e2}); run uvta-repair on it")
+            log.error("%s", e2)
+        ep.faults.reopen(w, now)  # samples arriving from now on are counted into it
+
+    def _lost(self, ep: _Open, stream: str, lost: int, before: int, after: int) -> None:
+        device = self._device_of.get(stream)
+        if device is None:
+            names = {d.stream for d in self.devices}
+            device = stream if stream in names else stream.rsplit("/", 1)[0]
+            self._device_of[stream] = device
+        t, message = self._problem.get(device, (0, ""))
+        recent = message if after - t < _PROBLEM_RECENT_NS else ""
+        ep.faults.samples(stream, lost, before, after, recent)
+
+    def _poll_devices(self, ep: _Open, now_mono: int) -> None:
+        """Device states and corrupt-frame counts into fault windows; close quiet ones."""
+        now = now_mono + self.epoch_offset_ns
+        for d in self.devices:
+            h = d.health()
+            if h.message:
+                self._problem[d.stream] = (now, h.message)
+            if h.state != "running" or h.message:
+                ep.faults.device(d.stream, h.state, h.message, now)
+            elif (w := ep.faults.get("device", d.stream)) is not None:
+                ep.faults.close(w, now)
+            corrupt = h.crc_errors - ep.crc.get(d.stream, h.crc_errors)
+            ep.crc[d.stream] = h.crc_errors
+            if corrupt > 0:
+                for w in ep.faults.open_windows():
+                    if w.kind == "samples" and self._device_of.get(w.stream) == d.stream:
+                        w.corrupt, w.dirty = w.corrupt + corrupt, True
+                        break
+        for w in ep.faults.open_windows():
+            if w.kind == "samples":
+                watch = self._watch.get(w.stream)
+                if watch is not None and watch.capture - w.end_ns > _MERGE_NS:
+                    ep.faults.close(w, w.end_ns)
 
     def _write_diagnostics(
         self, ep: _Open, now_mono: int, prev: dict[str, Health]
@@ -399,6 +679,8 @@ class Recorder:
             for k, v in sorted(h.extra.items()):
                 dh.extra.append(KeyValue(key=str(k), value=str(v)))
             msg.devices.append(dh)
+        for w in ep.faults.take_dirty():
+            msg.faults.append(w.to_message())
         # Logged at the arrival time the writer has reached: a writer running behind must not
         # stamp them ahead of the samples still queued, which the never-decreasing log_time
         # would then clamp forward. With nothing arriving, they are logged now.

@@ -77,9 +77,22 @@ _MESSAGES: dict[str, list[tuple[str, int, int, int, str]]] = {
         ("clock_resets", 12, F.TYPE_UINT64, _OPT, ""),
         ("extra", 13, F.TYPE_MESSAGE, _REP, ".uvta.KeyValue"),
     ],
+    "FaultWindow": [  # a stretch of time in which a stream lost data or a device was unwell
+        ("id", 1, F.TYPE_UINT64, _OPT, ""),  # the same id in later messages updates it
+        ("stream", 2, F.TYPE_STRING, _OPT, ""),  # sample stream, device, or "recorder"
+        ("kind", 3, F.TYPE_STRING, _OPT, ""),  # "samples" | "device" | "recorder"
+        ("start", 4, F.TYPE_MESSAGE, _OPT, ".google.protobuf.Timestamp"),
+        ("end", 5, F.TYPE_MESSAGE, _OPT, ".google.protobuf.Timestamp"),
+        ("lost", 6, F.TYPE_UINT64, _OPT, ""),  # samples known to be missing in the window
+        ("state", 7, F.TYPE_STRING, _OPT, ""),  # device windows: the device state
+        ("message", 8, F.TYPE_STRING, _OPT, ""),  # what the device said about it
+        ("corrupt", 9, F.TYPE_UINT64, _OPT, ""),  # corrupt frames counted in the window
+        ("open", 10, F.TYPE_BOOL, _OPT, ""),  # still going at the time of this message
+    ],
     "Diagnostics": [
         ("timestamp", 1, F.TYPE_MESSAGE, _OPT, ".google.protobuf.Timestamp"),
         ("devices", 2, F.TYPE_MESSAGE, _REP, ".uvta.DeviceHealth"),
+        ("faults", 3, F.TYPE_MESSAGE, _REP, ".uvta.FaultWindow"),  # new or changed since last
     ],
 }
 
@@ -122,6 +135,7 @@ SharpaJoints = _cls("SharpaJoints")
 KeyValue = _cls("KeyValue")
 DeviceHealth = _cls("DeviceHealth")
 Diagnostics = _cls("Diagnostics")
+FaultWindowMsg = _cls("FaultWindow")
 
 __all__ = [
     "CameraCalibration",
@@ -129,6 +143,7 @@ __all__ = [
     "DeviceHealth",
     "Diagnostics",
     "ExoSample",
+    "FaultWindowMsg",
     "FrameTransforms",
     "FsrSample",
     "KeyValue",

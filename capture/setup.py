@@ -36,6 +36,9 @@ class SimOptions:
     seed: int = 0
     fsr_rate_hz: int = 1000
     fsr_skew_ppm: float = 100.0  # the board's crystal runs fast
+    fsr_seq_start: int = 0  # the board's first u16 seq (near 65535: it wraps soon after start)
+    fsr_offset_us: int = 123_456  # the board's u32 us clock at start (near 2**32: it wraps)
+    fsr_half_frame_at_start: bool = False  # the driver's first read starts mid-frame
     exo_rate_hz: int = 500
     exo_transport: str = "slcan"  # "slcan" (adapter on a pty, own process) or "virtual"
     camera: str = "render"  # "render" (fisheye view of the scene) or a path to an MJPG .avi
@@ -264,13 +267,16 @@ def open_sim(options: SimOptions) -> RigSession:
 
     workdir = Path(tempfile.mkdtemp(prefix="uvta-sim-"))
     closers: list[Callable[[], None]] = [lambda: shutil.rmtree(workdir, ignore_errors=True)]
-    scene_t0_ns = time.monotonic_ns() + 500_000_000  # the demonstration starts in 0.5 s
+    # The demonstration starts as the rig opens: no emulator samples a scene time before 0.
+    scene_t0_ns = time.monotonic_ns()
     try:
         fsr_emu = FsrEmulator(
             FsrEmulatorConfig(
                 rate_hz=options.fsr_rate_hz,
                 skew_ppm=options.fsr_skew_ppm,
-                offset_us=123_456,
+                offset_us=options.fsr_offset_us,
+                seq_start=options.fsr_seq_start,
+                half_frame_at_start=options.fsr_half_frame_at_start,
                 seed=options.seed,
                 scene_seed=options.seed,
                 scene_t0_ns=scene_t0_ns,

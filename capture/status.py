@@ -57,8 +57,14 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
+def _episode_start_ns(s: EpisodeSummary) -> int:
+    """The episode's start (epoch ns) as its fault windows' times are measured from."""
+    return s.started_ns or min(w.start_ns for w in s.faults)
+
+
 def print_summary(s: EpisodeSummary, out: TextIO) -> None:
-    """The per-episode table: duration, samples and drops per stream, file size."""
+    """The per-episode table: duration, samples and drops per stream, the fault windows
+    (what was lost, when, how many samples), problems and file size."""
     flag = "DEGRADED" if s.degraded else "ok"
     out.write(f"\nepisode {s.path}  {s.duration_s:.1f} s  {_size(s.file_bytes)}  {flag}\n")
     out.write(f"  {'stream':<20}{'samples':>10}{'rate/s':>10}\n")
@@ -68,6 +74,13 @@ def print_summary(s: EpisodeSummary, out: TextIO) -> None:
     out.write(f"  {'device':<20}{'lost':>10}\n")
     for name, n in sorted(s.drops.items()):
         out.write(f"  {name:<20}{n:>10}\n")
+    if s.faults:
+        start = _episode_start_ns(s)
+        out.write(f"  {'fault window':<20}{'from s':>9}{'to s':>9}{'lost':>8}  what\n")
+        for w in s.faults:
+            t0, t1 = (w.start_ns - start) / 1e9, (w.end_ns - start) / 1e9
+            what = w.message or w.state or w.kind
+            out.write(f"  {w.stream:<20}{t0:>9.2f}{t1:>9.2f}{w.lost:>8}  {what}\n")
     for p in s.problems:
         out.write(f"  ! {p}\n")
     if s.write_error:

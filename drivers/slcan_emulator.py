@@ -10,7 +10,8 @@ pty would not take is dropped and counted, as adapter firmware does.
 
 Control on stdin, one line each, answered `ok [...]` on stdout: `silence N S`, `duplicate N`,
 `drop N K`, `sync HZ` (the adapter generates SYNC itself; 0 stops; its own SYNC is not echoed
-to the host), `dump PATH` (the sent log as .npz), `stats`, `quit`. It exits on stdin EOF or
+to the host), `garble N` (N malformed frame lines to the host, as a noisy bus or a failing
+adapter sends), `dump PATH` (the sent log as .npz), `stats`, `quit`. It exits on stdin EOF or
 when its parent dies. `SlcanEmulator` runs and drives that process.
 """
 
@@ -72,6 +73,12 @@ class LawicelAdapter:
         self._out += line.encode() + _OK
         self.stats["frames_to_host"] += 1
         return True
+
+    def garble(self, n: int) -> None:
+        """Queue `n` malformed frame lines for the host (cut short, bad hex)."""
+        for k in range(n):
+            self._out += (b"t18", b"t1818ZZ", b"t7")[k % 3] + _OK
+            self.stats["garbled_lines"] += 1
 
     def pending(self) -> bool:
         """Whether bytes wait to be written to the host."""
@@ -187,6 +194,8 @@ def _control(
             nodes.drop_next(int(args[0]), int(args[1]))
         elif cmd == "sync":
             sync = SyncClock(float(args[0])) if float(args[0]) > 0 else None
+        elif cmd == "garble":
+            adapter.garble(int(args[0]))
         elif cmd == "dump":
             nodes.log().save(args[0])
         elif cmd == "stats":
@@ -264,6 +273,10 @@ class SlcanEmulator:
     def generate_sync(self, rate_hz: float | None) -> None:
         """The adapter sends SYNC itself at `rate_hz` (None stops)."""
         self.command(f"sync {rate_hz or 0}")
+
+    def garble(self, n: int) -> None:
+        """The adapter sends `n` malformed frame lines to the host."""
+        self.command(f"garble {n}")
 
     def stats(self) -> dict[str, int]:
         """The nodes' and the adapter's counters."""
