@@ -122,7 +122,8 @@ def split_episodes(
         return [eps[i] for i in rng.permutation(len(eps))]
 
     human, robot = shuffled(found.by_embodiment(HUMAN)), shuffled(found.by_embodiment(ROBOT))
-    n_hold = options.holdout if options.holdout is not None else max(1, len(robot) // 10)
+    default = max(1, len(robot) // 10) if len(robot) >= 2 else 0  # keep one to train on
+    n_hold = options.holdout if options.holdout is not None else default
     if robot and n_hold >= len(robot):
         raise DatasetError(
             f"{len(robot)} robot episode(s) and --holdout {n_hold}: keep some for training"
