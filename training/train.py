@@ -253,13 +253,14 @@ def train(options: TrainOptions) -> TrainResult:
     )
     sampler = BalancedSampler(data.train.embodiment_of, seed=tc.seed, rank=rank, world_size=world)
     per_rank = max(1, tc.batch_size // world)
+    workers = min(tc.num_workers, os.cpu_count() or 1)  # more than cores only slows loading
     loader = DataLoader(
         data.train,
         batch_size=per_rank,
         sampler=sampler,
         collate_fn=collate_batch,
-        num_workers=tc.num_workers,
-        persistent_workers=tc.num_workers > 0,
+        num_workers=workers,
+        persistent_workers=workers > 0,
         pin_memory=device.type == "cuda",
     )
     steps_per_epoch = len(loader)
