@@ -93,6 +93,8 @@ class Assembler:
         seq = self._seq_of(data[0], now)
         if seq is None:
             return []
+        if self._own_sync:
+            seq = self._in_node_order(node, data[0], seq)
         self.any_pdo_ns = now
         last = self._node_seq[node]
         if seq == last:
@@ -170,6 +172,19 @@ class Assembler:
         expected = (now - self._head_ns) / self._period_ns
         k = max(-1, round((expected - step) / SYNC_COUNTER_MAX))
         return head + step + SYNC_COUNTER_MAX * k
+
+    def _in_node_order(self, node: int, counter: int, latest: int) -> int:
+        """The period a node's answer with this counter belongs to (our own SYNC).
+
+        `latest` is the newest SYNC sent with the counter, which is wrong by 240 periods once
+        the reader has fallen that far behind the SYNC thread. A node answers its periods in
+        order, so the answer belongs to the first period that carries this counter after both
+        the node's previous answer and the periods already finalized (a node silent for a
+        while answers a period that is still open).
+        """
+        lo = max(self._node_seq.get(node, -1) + 1, self.final if self.final is not None else 0)
+        first = lo + (counter - 1 - lo) % SYNC_COUNTER_MAX
+        return first if first <= latest else latest
 
     def _drop_below(self, seq: int) -> None:
         """Finalize every period before `seq` as dropped, noting which nodes were missing."""

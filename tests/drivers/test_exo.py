@@ -474,6 +474,26 @@ def test_a_starved_reader_keeps_answers_waiting_in_its_buffer() -> None:
     assert asm.dropped == 0
 
 
+def test_a_reader_more_than_240_periods_behind_keeps_each_answer_on_its_period() -> None:
+    """The SYNC counter wraps every 240 periods: a reader 0.6 s late (300 periods) must
+    still put every answer on the period it answered, not on the newest with its counter."""
+    asm = Assembler("exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True)
+    period = round(1e9 / RATE)
+    for seq in range(300):
+        asm.on_sync(seq, seq * period)
+    late = 300 * period
+    got = []
+    for seq in range(300):
+        for node in range(1, 7):
+            if node == 3 and seq in (10, 11):  # the adapter lost two of node 3's answers
+                continue
+            got += asm.on_pdo(node, pack_pdo(seq % 240 + 1, [seq % 16384] * 4), late)
+        asm.expire(late, idle=False)
+    assert [s.seq for s in got] == [s for s in range(300) if s not in (10, 11)]
+    assert all((s.payload.counts[:2] == s.seq % 16384).all() for s in got)
+    assert asm.stats["duplicate_pdos"] == 0
+
+
 def test_a_silent_node_still_expires_while_the_others_stream() -> None:
     asm = Assembler("exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True)
     period = round(1e9 / RATE)

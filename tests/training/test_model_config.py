@@ -5,6 +5,11 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
 import pytest
 
 from training.config import (
@@ -113,5 +118,6 @@ def test_run_config_dict() -> None:
 
 
 def test_packaged_in_pyproject() -> None:
-    text = (ROOT / "pyproject.toml").read_text()
-    assert 'training = ["configs/*.toml"]' in text
+    doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    data = doc["tool"]["setuptools"]["package-data"]["training"]
+    assert "configs/*.toml" in data and "*.toml" in data  # configs and the VTPM layout
