@@ -43,9 +43,9 @@ from capture.topics import (
     TF,
     WORLD,
     WRIST,
-    _fill_pose,
-    _fill_transform,
-    _matrix_quat,
+    fill_pose,
+    fill_transform,
+    matrix_quat,
     robot_deformation_topic,
 )
 from drivers.scene import FINGERS, JOINT_NAMES, WRIST_T_CAMERA, Scene, SceneConfig
@@ -89,7 +89,7 @@ def _scene(options: RobotSimOptions) -> Scene:
 def _pose_msg(frame: str, m: np.ndarray, ns: int) -> Any:
     msg = PoseInFrame(frame_id=frame)
     set_time(msg.timestamp, ns)
-    _fill_pose(msg.pose, m[:3, 3], _matrix_quat(m))
+    fill_pose(msg.pose, m[:3, 3], matrix_quat(m))
     return msg
 
 
@@ -133,7 +133,7 @@ def _messages(options: RobotSimOptions, t0_ns: int) -> list[tuple[int, int, str,
             img.encoding, img.step, img.data = "mono8", MAP_WIDTH, maps[finger].tobytes()
             set_time(img.timestamp, t0_ns + round(t * _NS))
             add("tactile", t, robot_deformation_topic(finger), img)
-    cam_q = _matrix_quat(WRIST_T_CAMERA)
+    cam_q = matrix_quat(WRIST_T_CAMERA)
     for k in range(int(options.duration_s * options.control_hz)):
         t = k / options.control_hz
         ns = t0_ns + round(t * _NS)
@@ -146,8 +146,8 @@ def _messages(options: RobotSimOptions, t0_ns: int) -> list[tuple[int, int, str,
         add("control", t, ROBOT_HAND_COMMAND, _joints_msg(command_q, ns, k))
         add("control", t, ROBOT_HAND_STATE, _joints_msg(state_q, ns, k))
         tfs = FrameTransforms()
-        _fill_transform(tfs.transforms.add(), WORLD, WRIST, state_pose, ns)
-        _fill_transform(tfs.transforms.add(), WRIST, CAMERA, WRIST_T_CAMERA, ns, cam_q)
+        fill_transform(tfs.transforms.add(), WORLD, WRIST, state_pose, ns)
+        fill_transform(tfs.transforms.add(), WRIST, CAMERA, WRIST_T_CAMERA, ns, cam_q)
         add("control", t, TF, tfs)
     out.sort(key=lambda m: (m[0], m[1]))
     return out

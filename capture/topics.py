@@ -63,20 +63,22 @@ class Out:
     message: Any
 
 
-def _fill_pose(pose: Any, position: np.ndarray, quaternion: np.ndarray) -> None:
+def fill_pose(pose: Any, position: np.ndarray, quaternion: np.ndarray) -> None:
+    """Set a foxglove Pose from a position and an x, y, z, w quaternion."""
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
     o = pose.orientation
     o.x, o.y, o.z, o.w = (float(v) for v in quaternion)
 
 
-def _fill_transform(
+def fill_transform(
     tf: Any, parent: str, child: str, m: np.ndarray, time_ns: int, q: np.ndarray | None = None
 ) -> None:
+    """Set a foxglove FrameTransform from a 4x4 (its quaternion given, or derived)."""
     set_time(tf.timestamp, time_ns)
     tf.parent_frame_id, tf.child_frame_id = parent, child
     tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in m[:3, 3])
     r = tf.rotation
-    r.x, r.y, r.z, r.w = (float(v) for v in (_matrix_quat(m) if q is None else q))
+    r.x, r.y, r.z, r.w = (float(v) for v in (matrix_quat(m) if q is None else q))
 
 
 # Closed-form rotation conversions: scipy's Rotation costs ~0.1 ms a call, and the writer
@@ -96,7 +98,7 @@ def _pose_matrix(p: TrackerPose) -> np.ndarray:
     return m
 
 
-def _matrix_quat(m: np.ndarray) -> np.ndarray:
+def matrix_quat(m: np.ndarray) -> np.ndarray:
     """x, y, z, w of the rotation part of a 4x4 (Shepperd's method, w >= 0)."""
     r = m[:3, :3]
     tr = r[0, 0] + r[1, 1] + r[2, 2]
@@ -127,7 +129,7 @@ class MessageBuilder:
     def __init__(self, wrist_T_tracker: np.ndarray, wrist_T_camera: np.ndarray) -> None:
         self._tracker_T_wrist = np.linalg.inv(wrist_T_tracker)
         self._wrist_T_camera = np.asarray(wrist_T_camera, dtype=float)
-        self._camera_q = _matrix_quat(self._wrist_T_camera)  # constant: convert once
+        self._camera_q = matrix_quat(self._wrist_T_camera)  # constant: convert once
         self._lighthouse_T_reference: np.ndarray | None = None
         self.world_T_wrist: np.ndarray | None = None  # the latest, for live views
 
@@ -171,7 +173,7 @@ class MessageBuilder:
             return  # a pose without tracking is noise: keep the flag, not the pose
         pose = PoseInFrame(frame_id=LIGHTHOUSE)
         set_time(pose.timestamp, time_ns)
-        _fill_pose(pose.pose, p.position, p.quaternion)
+        fill_pose(pose.pose, p.position, p.quaternion)
         yield Out(tracker_pose_topic(p.role), pose)
         m = _pose_matrix(p)
         if p.role == "reference":
@@ -181,8 +183,8 @@ class MessageBuilder:
                 self._tracker_T_wrist
             )
             tfs = FrameTransforms()
-            _fill_transform(tfs.transforms.add(), WORLD, WRIST, self.world_T_wrist, time_ns)
-            _fill_transform(
+            fill_transform(tfs.transforms.add(), WORLD, WRIST, self.world_T_wrist, time_ns)
+            fill_transform(
                 tfs.transforms.add(), WRIST, CAMERA, self._wrist_T_camera, time_ns, self._camera_q
             )
             yield Out(TF, tfs)

@@ -24,8 +24,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from capture.archive import ArchiveError
 from training.frames import EpisodeFrames, FrameConfig, episode_frames
-from training.streams import EpisodeStreams, read_streams
+from training.streams import EpisodeRejected, EpisodeStreams, read_streams
 from training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
 FORMAT_VERSION = 1
@@ -178,9 +179,6 @@ class EpisodeCache:
         Raises capture.archive.ArchiveError (unreadable file) or EpisodeRejected (unusable);
         the verdict is remembered with the content hash, so a rejected archive is not read
         again until it changes."""
-        from capture.archive import ArchiveError
-        from training.streams import EpisodeRejected
-
         archive = Path(archive)
         d = self.directory(archive)
         marker = _rejected_marker(d)
@@ -203,8 +201,6 @@ class EpisodeCache:
         return CachedEpisode(d, meta, arrays)
 
     def _process(self, archive: Path, target: Path) -> None:
-        from training.streams import EpisodeRejected
-
         if self._vtpm is None:
             self._vtpm = Vtpm(VtpmConfig.load(self.vtpm_config))
         streams = read_streams(archive, self._vtpm)

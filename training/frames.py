@@ -152,16 +152,14 @@ def _span(s: EpisodeStreams, grid: np.ndarray, tactile: np.ndarray, h: int) -> S
     image_index = _nearest(s.image_times_ns, grid)
     wrist = interpolate_poses(s.wrist, grid)
     joints = interpolate(s.joints, grid).astype(np.float32)
-    if s.embodiment == HUMAN:  # the next state is the target: one fewer target than frames
-        target_pose, target_q, n_targets, shift = wrist, joints, len(grid) - 1, 1
-    else:
+    if s.embodiment == HUMAN:  # the next state is the target of each step
+        target_pose, target_q, shift = wrist, joints, 1
+    else:  # the command recorded at each step is its target
         assert s.wrist_command is not None and s.joints_command is not None
         target_pose = interpolate_poses(s.wrist_command, grid)
         target_q = interpolate(s.joints_command, grid).astype(np.float32)
-        n_targets, shift = len(grid), 0
-    idx = np.arange(len(grid))[:, None] + shift + np.arange(h)[None, :]
-    mask = idx < n_targets + shift
-    idx = np.minimum(idx, n_targets + shift - 1)
+        shift = 0
+    idx, mask = _chunks(np.arange(len(grid)), len(grid), h, shift)
     action = np.empty((len(grid), h, ACTION_DIM), np.float32)
     for t in range(len(grid)):
         action[t, :, :WRIST_DIM] = relative_targets(wrist[t], target_pose[idx[t]])

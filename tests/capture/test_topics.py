@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from capture.topics import _matrix_quat, _pose_matrix
+from capture.topics import _pose_matrix, matrix_quat
 from drivers.base import TrackerPose
 
 
@@ -13,7 +13,7 @@ def test_quaternion_and_matrix_conversions_match_scipy() -> None:
         m = np.eye(4)
         m[:3, :3] = Rotation.from_quat(q).as_matrix()
         expected = q if q[3] >= 0 else -q
-        assert np.allclose(_matrix_quat(m), expected, atol=1e-9)
+        assert np.allclose(matrix_quat(m), expected, atol=1e-9)
         p = _pose_matrix(TrackerPose("wrist", "LHR-1", np.array([1.0, 2.0, 3.0]), q))
         assert np.allclose(p[:3, :3], m[:3, :3], atol=1e-9)
         assert np.allclose(p[:3, 3], [1.0, 2.0, 3.0])
