@@ -105,9 +105,15 @@ class FaultWindow:
 
     def to_message(self) -> Any:
         m = FaultWindowMsg(
-            id=self.id, stream=self.stream, kind=self.kind, lost=self.lost, state=self.state,
-            message=self.message, corrupt=self.corrupt, open=self.open,
-        )  # fmt: skip
+            id=self.id,
+            stream=self.stream,
+            kind=self.kind,
+            lost=self.lost,
+            state=self.state,
+            message=self.message,
+            corrupt=self.corrupt,
+            open=self.open,
+        )
         set_time(m.start, self.start_ns)
         set_time(m.end, self.end_ns)
         return m
@@ -545,7 +551,13 @@ class Recorder:
         if watch is None:
             watch = self._watch[sample.stream] = _StreamWatch()
         loss = watch.update(sample.seq, capture)
-        if ep is not None and loss is not None and loss[1] >= ep.start_ns:
+        # A gap counts when it lies inside the episode: after its start, or after a sample
+        # already written into it (one the writer's queue held from before the start).
+        if (
+            ep is not None
+            and loss is not None
+            and (loss[1] >= ep.start_ns or sample.stream in ep.streams)
+        ):
             self._lost(ep, sample.stream, loss[0], loss[1], capture)
         if ep is None or ep.error:
             if isinstance(sample.payload, TrackerPose):  # keep the /tf state current
@@ -699,7 +711,16 @@ class Recorder:
         problems: list[str] = []
         for d in self.devices:
             h, h0 = d.health(), ep.health_at_start.get(d.stream, Health())
-            drops[d.stream] = h.dropped - h0.dropped
+            # The driver's count since the start misses drops it saw before the start whose
+            # gap still lies inside the file (queued samples from before the start written
+            # after it); the recorder's own gap count of this device's streams catches those.
+            seen = sum(
+                w.lost
+                for w in ep.faults.windows
+                if w.kind == "samples"
+                and (w.stream == d.stream or w.stream.startswith(d.stream + "/"))
+            )
+            drops[d.stream] = max(h.dropped - h0.dropped, seen)
             if drops[d.stream]:
                 problems.append(f"{d.stream}: {drops[d.stream]} samples lost")
             if h.crc_errors > h0.crc_errors:
