@@ -65,23 +65,14 @@ class EpisodeStreams:
     notes: list[str] = field(default_factory=list)  # what was skipped while reading
 
 
-def _pose_matrix(p: object) -> np.ndarray:
+def _matrix(rotation: object, translation: object) -> np.ndarray:
+    """4x4 from protobuf x, y, z, w quaternion and x, y, z vector messages."""
     from scipy.spatial.transform import Rotation
 
+    r, t = rotation, translation
     m = np.eye(4)
-    o = p.orientation  # type: ignore[attr-defined]
-    m[:3, :3] = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
-    m[:3, 3] = [p.position.x, p.position.y, p.position.z]  # type: ignore[attr-defined]
-    return m
-
-
-def _tf_matrix(tf: object) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    m = np.eye(4)
-    r, t = tf.rotation, tf.translation  # type: ignore[attr-defined]
-    m[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
-    m[:3, 3] = [t.x, t.y, t.z]
+    m[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()  # type: ignore[attr-defined]
+    m[:3, 3] = [t.x, t.y, t.z]  # type: ignore[attr-defined]
     return m
 
 
@@ -167,7 +158,7 @@ def _read_human(ep: Episode, max_gap_s: float = 0.1) -> EpisodeStreams:
             for tf in m.message.transforms:
                 if tf.parent_frame_id == WORLD and tf.child_frame_id == WRIST:
                     tf_t.append(m.publish_time_ns)
-                    tf_v.append(_tf_matrix(tf))
+                    tf_v.append(_matrix(tf.rotation, tf.translation))
     if any(len(v) != 20 for v in fsr_v[:1]):
         raise EpisodeRejected(f"{ep.path}: {FSR} carries {len(fsr_v[0])} counts, expected 20")
     image_times, images = _image_stream(ep, img)
@@ -212,7 +203,7 @@ def _read_robot(ep: Episode, vtpm: Vtpm) -> EpisodeStreams:
             maps.setdefault(m.publish_time_ns, {})[finger_of[m.topic]] = m.message
         elif m.topic in (ROBOT_EE_POSE, ROBOT_EE_COMMAND):
             poses[m.topic][0].append(m.publish_time_ns)
-            poses[m.topic][1].append(_pose_matrix(m.message.pose))
+            poses[m.topic][1].append(_matrix(m.message.pose.orientation, m.message.pose.position))
         else:
             poses[m.topic][0].append(m.publish_time_ns)
             poses[m.topic][1].append(np.asarray(m.message.positions, np.float64))
