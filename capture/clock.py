@@ -5,16 +5,23 @@ often large (batching, scheduling). The device's own counter is regular but runs
 oscillator. So, per stream, fit host = t_dev + a + s * t_dev from the *lower envelope* of
 d = arrival - t_dev (the samples that were delayed least), then subtract the constant
 transport latency measured for the device. The envelope is tracked as the minimum of d in
-short bins; a least-squares line through the bin minima of the last ~30 s gives offset and
-skew. A sample below the line proves the line too high, so the offset drops at once.
+short bins; the line is the supporting line of those bin minima that lies under all of them
+and is closest to them in total: the edge of their lower convex hull above the window's mean
+device time (the linear programme of Moon, Skelly and Towsley, "Estimation and removal of
+clock skew from network delay measurements", 1999). A least-squares line through the minima
+would be wrong here: a device sampling on its own clock but delivered on the host's USB frames
+has an envelope that is a staircase, flat while the two clocks stay in phase and one frame
+lower each time they slip; the least-squares slope of a few steps depends on where the window
+cuts them, the supporting line through the step corners does not. A sample below the line
+proves the line too high, so the offset drops at once.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-
-import numpy as np
 
 _LATE_RESET_S = 2.0  # samples still arriving late after this long: the clock stepped
 
@@ -24,7 +31,10 @@ class ClockConfig:
     """Tuning of one stream's estimator."""
 
     bin_s: float = 0.5  # envelope resolution: minimum of d per bin
-    window_s: float = 30.0  # bins used for the offset + skew fit
+    # Bins used for the offset + skew fit. The envelope of a device beating against 1 ms USB
+    # frames slips one frame every 1 / skew (10 s at 100 ppm, 50 s at 20 ppm): the skew is
+    # only seen once the window holds two slips.
+    window_s: float = 120.0
     latency_ns: int = 0  # constant transport latency of this device, from calibration
     reset_s: float = 0.5  # below the line by more: the clock jumped; above: a late sample
     min_fit_bins: int = 4  # below this, skew is taken as 0
@@ -126,17 +136,40 @@ class CaptureClock:
                 self._refit()
             self._cur_bin = b
             self._cur = (x, d)
-        elif d < self._cur[1]:  # type: ignore[index]
+        elif d - self._s * x < self._cur[1] - self._s * self._cur[0]:  # type: ignore[index]
+            # Lowest against the current skew, not lowest d: on a staircase envelope the bin
+            # that holds a corner then keeps the corner, not any sample of the flat step.
             self._cur = (x, d)
 
     def _refit(self) -> None:
-        pts = np.asarray(self._bins)
+        pts = self._bins
         if len(pts) < self.config.min_fit_bins:
             self._s = 0.0
-            self._a = float(pts[:, 1].min())
+            self._a = min(d for _, d in pts)
             return
-        s, a = np.polyfit(pts[:, 0], pts[:, 1], 1)
-        self._s, self._a = float(s), float(a)
-        # Keep the line under the envelope points it was fitted to, so that the latency
-        # calibration is referenced to the least-delayed samples and not their mean.
-        self._a += float((pts[:, 1] - (self._a + self._s * pts[:, 0])).min())
+        self._s, self._a = supporting_line(pts)
+
+
+def _lower_hull(pts: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Vertices of the lower convex hull of points sorted by x (monotone chain)."""
+    hull: list[tuple[float, float]] = []
+    for x, y in pts:
+        while len(hull) >= 2:
+            (x0, y0), (x1, y1) = hull[-2], hull[-1]
+            if (x1 - x0) * (y - y0) - (y1 - y0) * (x - x0) > 0:  # left turn: keep the corner
+                break
+            hull.pop()
+        hull.append((x, y))
+    return hull
+
+
+def supporting_line(pts: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """(slope, intercept) of the line under every point that is closest to them in total:
+    the lower hull's edge above the points' mean x. At least two distinct x, sorted by x."""
+    hull = _lower_hull(pts)
+    mean_x = sum(x for x, _ in pts) / len(pts)
+    (x0, y0), (x1, y1) = next(
+        (e for e in itertools.pairwise(hull) if e[1][0] >= mean_x), (hull[-2], hull[-1])
+    )
+    slope = (y1 - y0) / (x1 - x0)
+    return slope, y0 - slope * x0

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from capture.clock import CaptureClock, ClockConfig
+from capture.clock import CaptureClock, ClockConfig, supporting_line
 
 
 def simulate(
@@ -24,6 +24,26 @@ def simulate(
     delay = floor_us * 1e3 + rng.exponential(jitter_mean_us * 1e3, n)
     arrival = np.maximum.accumulate(true + delay.astype(np.int64))  # delivery keeps order
     return true, dev, arrival
+
+
+def simulate_usb_frames(
+    seconds: float, skew_ppm: float, frame_us: float = 1000.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 1 kHz board sampling on its own clock, delivered on the host's 1 ms USB frames.
+
+    Sample k is taken at device time k ms; it leaves with the first frame after it, plus a
+    floor latency and exponential jitter per frame. The two clocks beat: the envelope of
+    arrival - device time is a staircase that slips one frame every 1 / skew seconds.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.arange(int(seconds * 1000))
+    dev = 987_654_321_000 + k * 1_000_000
+    true = 5_000_000_000_000 + 333_333 + (k * 1e6 / (1 + skew_ppm * 1e-6)).astype(np.int64)
+    frame = int(frame_us * 1000)
+    poll = -(-true // frame) * frame
+    polls, which = np.unique(poll, return_inverse=True)
+    jitter = rng.exponential(200_000, len(polls)).astype(np.int64)[which]
+    return true, dev, np.maximum.accumulate(poll + 240_000 + jitter)
 
 
 def run(clock: CaptureClock, dev: np.ndarray, arrival: np.ndarray) -> np.ndarray:
@@ -118,3 +138,27 @@ def test_a_clock_that_steps_back_while_counting_on_is_relearned() -> None:
     assert clock.resets == 1
     err_us = np.abs(est - true[keep])[5000 + 3000 :] / 1e3  # 2 s to notice, 4 s to relearn
     assert np.percentile(err_us, 99) < 200
+
+
+@pytest.mark.parametrize("skew_ppm", [100.0, -60.0])
+def test_usb_frame_staircase_is_followed_through_its_corners(skew_ppm: float) -> None:
+    """The beat of device sampling against host USB frames: a least-squares line through the
+    staircase's bin minima tilts with where the window cuts the steps (errors of a few hundred
+    us); the supporting line through the corners keeps the true skew."""
+    true, dev, arr = simulate_usb_frames(150, skew_ppm)
+    clock = CaptureClock(ClockConfig(latency_ns=240_000))
+    est = run(clock, dev, arr)
+    err_us = np.abs(est - true)[125_000:] / 1e3  # once the window holds several slips
+    assert np.percentile(err_us, 99) < 30, np.percentile(err_us, 99)
+    assert abs(clock.state().skew_ppm - skew_ppm) < 0.5
+
+
+def test_supporting_line_lies_under_every_point_and_touches_the_hull() -> None:
+    rng = np.random.default_rng(7)
+    x = np.sort(rng.uniform(0, 100, 60))
+    y = 3.0 - 0.2 * x + rng.exponential(1.0, 60)
+    slope, intercept = supporting_line(list(zip(x.tolist(), y.tolist(), strict=True)))
+    residual = y - (intercept + slope * x)
+    assert residual.min() > -1e-9
+    assert (residual < 1e-9).sum() >= 2  # an edge of the hull: two points on the line
+    assert abs(slope + 0.2) < 0.05

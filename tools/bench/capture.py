@@ -1,15 +1,17 @@
 """Recorder benchmark: the whole simulated rig at full rates into one episode.
 
-    python tools/bench/capture.py [--seconds 60] [--warmup 15] [--out DIR]
+    python tools/bench/capture.py [--seconds 60] [--warmup 120] [--out DIR]
 
 FSR 1 kHz, exo 500 Hz, wrist camera 1280x800 @ 60 fps (a pre-rendered MJPG loop played
 through the video-file source: the renderer is too slow for 60 fps), trackers 250 Hz, each
-device behind its real channel. After `--warmup` seconds of clock learning one episode is
-recorded for `--seconds`, then per stream it prints expected / recorded / lost (against the
+device behind its real channel. After `--warmup` seconds of clock learning (by default the
+estimator's fit window; `--warmup 15` shows a first episode right after a cold start) one
+episode is recorded for `--seconds`, then per stream it prints expected / recorded / lost (against the
 emulators' own logs), the capture-time error p50/p99 of the estimator next to arrival-time
 stamping measured in the same run, the recorder's CPU (writer thread and each driver's
-threads, % of one core) and the file rate in MB/min. `--out DIR` keeps the episode and the
-emulators' logs (fsr-sent.npy, exo-log.npz, tracker-poses.csv) for a closer look.
+threads, % of one core) and the file rate in MB/min. `--out DIR` keeps the episode, the
+emulators' logs (fsr-sent.npy, exo-log.npz, tracker-poses.csv) and the file clock's offset
+(epoch-offset-ns.txt) for a closer look.
 
 Targets: 0 lost; estimator p99 <= 0.1 ms on an idle machine; at least 20x better than
 arrival stamping; recorder (writer thread) under 50% of one core.
@@ -34,6 +36,7 @@ import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
 
+from capture.clock import ClockConfig  # noqa: E402
 from capture.setup import SimOptions, open_sim  # noqa: E402
 from capture.topics import (  # noqa: E402
     CAMERA_IMAGE,
@@ -48,6 +51,7 @@ from drivers.scene import Scene, SceneConfig  # noqa: E402
 from drivers.tracker_emulator import read_pose_file  # noqa: E402
 
 _NS = 1_000_000_000
+_WARMUP_S = ClockConfig().window_s
 
 
 @dataclass
@@ -267,6 +271,7 @@ def run(seconds: float, warmup: float, out_dir: Path) -> None:
         rec.close()
         session.close()
     offset = rec.epoch_offset_ns
+    (out_dir / "epoch-offset-ns.txt").write_text(f"{offset}\n")  # file times -> monotonic
     msgs = read_messages(path)
     rows = [
         fsr_row(msgs[FSR], sent, offset),
@@ -297,9 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0, help="episode length (60)")
     p.add_argument(
-        "--warmup", type=float, default=15.0,
-        help="clock learning before the episode (15; the FSR board's 100 ppm skew shows "
-        "once its sample phase slips one 1 ms USB poll, after 10 s)",
+        "--warmup", type=float, default=_WARMUP_S,
+        help=f"clock learning before the episode ({_WARMUP_S:.0f}: the estimator's fit window; "
+        "the FSR board's 100 ppm skew against 1 ms USB polls shows as one slip per 10 s and "
+        "the fit is best once the window holds several)",
     )  # fmt: skip
     p.add_argument("--out", type=Path, help="keep the episode and logs here (default: temp)")
     args = p.parse_args(argv)
