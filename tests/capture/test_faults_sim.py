@@ -39,7 +39,8 @@ import pytest
 from test_recording import unwrap, wait_for
 
 from capture.archive import open_episode
-from capture.recorder import EpisodeSummary, FaultWindow
+from capture.faults import FaultWindow
+from capture.recorder import EpisodeSummary
 from capture.setup import SimOptions, open_sim
 from capture.topics import (
     CAMERA_IMAGE,

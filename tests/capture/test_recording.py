@@ -740,9 +740,11 @@ def test_a_signal_mid_episode_finishes_the_file(interrupted: tuple[Run, Path]) -
         stats = make_reader(f).get_summary().statistics  # type: ignore[union-attr]
     assert stats.message_count == len(ep.order)
     got = fsr_seqs(ep)
-    assert int(summary["samples.fsr"]) == len(got) > 500
-    assert int(summary["drops.fsr"]) >= got[-1] - got[0] + 1 - len(got)
-    assert 1.0 < float(summary["duration_s"]) < 30.0  # stopped by the signal, not the clock
+    span = f"{got[0]}..{got[-1]}" if len(got) else "none"
+    said = f"summary {summary}; fsr seqs {span}, {len(got)} in the file"
+    assert int(summary["samples.fsr"]) == len(got) > 500, said
+    assert int(summary["drops.fsr"]) >= got[-1] - got[0] + 1 - len(got), said
+    assert 1.0 < float(summary["duration_s"]) < 30.0, said  # stopped by the signal, not the clock
     stdout = run.proc.stdout.read()  # type: ignore[union-attr]
     assert str(path) in stdout  # the episode's summary table
 

@@ -6,9 +6,9 @@ FSR 1 kHz, exo 500 Hz, wrist camera 1280x800 @ 60 fps (a pre-rendered MJPG loop 
 through the video-file source: the renderer is too slow for 60 fps), trackers 250 Hz, each
 device behind its real channel. After `--warmup` seconds of clock learning (by default the
 estimator's fit window; `--warmup 15` shows a first episode right after a cold start) one
-episode is recorded for `--seconds`, then per stream it prints expected / recorded / lost (against the
-emulators' own logs), the capture-time error p50/p99 of the estimator next to arrival-time
-stamping measured in the same run, the recorder's CPU (writer thread and each driver's
+episode is recorded for `--seconds`, then per stream it prints expected / recorded / lost
+(against the emulators' own logs), the capture-time error p50/p99 of the estimator next to
+arrival-time stamping measured in the same run, the recorder's CPU (writer thread and each driver's
 threads, % of one core) and the file rate in MB/min. `--out DIR` keeps the episode, the
 emulators' logs (fsr-sent.npy, exo-log.npz, tracker-poses.csv) and the file clock's offset
 (epoch-offset-ns.txt) for a closer look.
