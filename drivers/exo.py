@@ -47,7 +47,8 @@ class ExoConfig:
     send_sync: bool = True  # False: the adapter generates SYNC, group PDOs by their counter
     nodes: tuple[int, ...] = NODES
     heartbeat_timeout_s: float | None = 2.5  # None: the nodes send no heartbeat
-    pdo_timeout_s: float = 0.05
+    pdo_timeout_s: float = 0.05  # a node this far behind the others has lost the period
+    stall_s: float = 1.0  # the whole bus quiet this long: the pending periods are lost
     calibration: ExoCalibration = field(default_factory=ExoCalibration)
     stream: str = "exo"
     # Passed to the python-can bus, e.g. slcan: {"tty_baudrate": 115200, "sleep_after_open": 0.1}
@@ -218,7 +219,13 @@ class ExoDriver(Device):
         self._register_thread()
         cfg = self.config
         asm = Assembler(
-            self.stream, cfg.nodes, cfg.calibration, cfg.rate_hz, cfg.pdo_timeout_s, cfg.send_sync
+            self.stream,
+            cfg.nodes,
+            cfg.calibration,
+            cfg.rate_hz,
+            cfg.pdo_timeout_s,
+            cfg.send_sync,
+            stall_s=cfg.stall_s,
         )
         watch = NodeWatch(cfg.nodes, cfg.pdo_timeout_s, cfg.heartbeat_timeout_s, cfg.send_sync)
         try:

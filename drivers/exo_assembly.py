@@ -41,8 +41,9 @@ class Assembler:
     """Groups TPDOs by SYNC period into complete samples; counts what goes missing.
 
     A period ends delivered (every expected node answered) or dropped (a later period
-    completed first, or `timeout_s` passed); periods are finalized in seq order. seq is the
-    unwrapped SYNC counter: counter = seq % 240 + 1.
+    completed first, or `timeout_s` passed while other nodes answered on, or `stall_s` passed
+    with the whole bus quiet); periods are finalized in seq order. seq is the unwrapped SYNC
+    counter: counter = seq % 240 + 1.
     """
 
     def __init__(
@@ -53,13 +54,16 @@ class Assembler:
         rate_hz: float,
         timeout_s: float,
         own_sync: bool,
+        stall_s: float = 1.0,
     ) -> None:
         self._stream = stream
         self._nodes = tuple(nodes)
         self._expected = sum(1 << n for n in nodes)
         self._angles = calibration.angles
         self._period_ns = 1e9 / rate_hz
-        self._timeout_ns = round(timeout_s * 1e9)
+        # With every node quiet, a stalled adapter or host may still deliver the answers (the
+        # whole bus late by tens of ms); a dead bus is told by the node watch meanwhile.
+        self._stall_ns = round(max(timeout_s, stall_s) * 1e9)
         self._timeout_periods = max(1, round(timeout_s * rate_hz))
         self.newest_answered = -1  # newest seq any node has answered
         self._own_sync = own_sync
@@ -136,12 +140,13 @@ class Assembler:
 
         A period is given up once the nodes that do answer have moved `timeout_s` worth of
         periods past it. Only when nothing is waiting to be read (`idle`) does the wall clock
-        count too: a reader that was starved must not drop answers still in its buffer.
+        count too, after `stall_s`: a reader that was starved must not drop answers still in
+        its buffer, nor an adapter that stalled answers it has yet to pass on.
         """
         while self._pending:
             seq = min(self._pending)
             behind = self.newest_answered - seq > self._timeout_periods
-            stale = idle and now - self._pending[seq].start_ns > self._timeout_ns
+            stale = idle and now - self._pending[seq].start_ns > self._stall_ns
             if not (behind or stale):
                 return
             self._drop_below(seq + 1)

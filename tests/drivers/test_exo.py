@@ -474,6 +474,38 @@ def test_a_starved_reader_keeps_answers_waiting_in_its_buffer() -> None:
     assert asm.dropped == 0
 
 
+def test_a_stalled_adapter_delivers_its_answers_late_and_nothing_is_dropped() -> None:
+    """The adapter (or the host) stalls 200 ms with the SYNCs already sent: the bus is quiet,
+    the reader idle, then every answer arrives at once. They must all still count."""
+    asm = Assembler("exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True)
+    period = round(1e9 / RATE)
+    for seq in range(100):
+        asm.on_sync(seq, seq * period)
+    for t in range(0, 200 * 10**6, 10**7):  # the reader's 10 ms checks on an idle bus
+        asm.expire(100 * period + t, idle=True)
+    late = 100 * period + 200_000_000
+    got = []
+    for seq in range(100):
+        for node in range(1, 7):
+            got += asm.on_pdo(node, pack_pdo(seq % 240 + 1, [seq % 16384] * 4), late)
+    assert [s.seq for s in got] == list(range(100))
+    assert asm.dropped == 0
+
+
+def test_a_bus_quiet_past_the_stall_limit_loses_its_pending_periods() -> None:
+    asm = Assembler(
+        "exo", (1, 2, 3, 4, 5, 6), ExoCalibration(), RATE, 0.05, own_sync=True, stall_s=0.3
+    )
+    period = round(1e9 / RATE)
+    for seq in range(100):
+        asm.on_sync(seq, seq * period)
+    asm.expire(290_000_000, idle=True)
+    assert asm.dropped == 0  # the first period began 0.29 s ago: within the stall limit
+    asm.expire(100 * period + 310_000_000, idle=True)
+    assert asm.dropped == 100  # every period began more than 0.3 s ago
+    assert asm.on_pdo(1, pack_pdo(1, [0] * 4), 100 * period + 320_000_000) == []
+
+
 def test_a_reader_more_than_240_periods_behind_keeps_each_answer_on_its_period() -> None:
     """The SYNC counter wraps every 240 periods: a reader 0.6 s late (300 periods) must
     still put every answer on the period it answered, not on the newest with its counter."""
