@@ -56,6 +56,7 @@ class CameraSection:
     height: int = 800
     fps: int = 60
     exposure: int = 100  # V4L2 absolute exposure units (100 us), fixed
+    buffers: int = 8  # V4L2 capture queue: frames the grab thread may fall behind
     latency_us: int = 0
 
 
@@ -154,7 +155,7 @@ def parse_rig(text: str, source: str = "<rig>") -> Rig:
                 raise RigFileError(
                     f"{where}: [{name}] {key} = {value!r} must be {_type_name(hints[key])}"
                 )
-            positive = ("rate_hz", "fps", "width", "height", "bitrate")
+            positive = ("rate_hz", "fps", "width", "height", "bitrate", "buffers")
             if key.endswith(positive) and not isinstance(value, bool) and value <= 0:
                 raise RigFileError(f"{where}: [{name}] {key} must be positive, got {value}")
         sections[name] = cls(**body)

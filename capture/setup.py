@@ -45,6 +45,7 @@ class SimOptions:
     camera_width: int = 640
     camera_height: int = 480
     camera_fps: int = 30
+    camera_buffers: int = CameraSection.buffers  # the emulated V4L2 queue, as the rig's
     tracker_rate_hz: int = 250
     # Constant delivery latencies of the emulated transports, as a latency calibration would
     # measure them (the envelope of arrival - capture): USB bursts, pty, pipe.
@@ -221,7 +222,7 @@ def _camera(s: CameraSection) -> Device:
 
     src = s.source
     if isinstance(src, int) or str(src).startswith("/dev/"):
-        source = V4L2Source(src, s.width, s.height, s.fps, s.exposure)
+        source = V4L2Source(src, s.width, s.height, s.fps, s.exposure, s.buffers)
         return FisheyeCamera(source, nominal_fps=s.fps)
     from drivers.camera_emulator import VideoFileSource
 
@@ -310,9 +311,10 @@ def open_sim(options: SimOptions) -> RigSession:
                 options.camera_height,
                 options.camera_fps,
                 scene_t0_ns=scene_t0_ns,
+                buffers=options.camera_buffers,
             )
         else:
-            source = VideoFileSource(options.camera)
+            source = VideoFileSource(options.camera, buffers=options.camera_buffers)
         camera = FisheyeCamera(source, nominal_fps=source.fps)
 
         tracker_log = workdir / "tracker-poses.csv"

@@ -13,6 +13,7 @@ delivered as received, because the archive keeps raw device data; it is counted 
 from __future__ import annotations
 
 import abc
+import logging
 import os
 import stat
 import threading
@@ -21,6 +22,8 @@ from dataclasses import dataclass
 import cv2
 
 from drivers.base import CameraFrame, Device, DeviceError, Health, Sample, SampleSink, monotonic_ns
+
+log = logging.getLogger(__name__)
 
 # V4L2_CID_EXPOSURE_AUTO menu values, which OpenCV passes through unchanged for
 # CAP_PROP_AUTO_EXPOSURE unless OPENCV_VIDEOIO_V4L_RANGE_NORMALIZED=1 (then 0.25 = manual).
@@ -120,7 +123,9 @@ class V4L2Source(FrameSource):
     exposes no frame sequence number, so drops are found from timestamp gaps. Fixed exposure
     is `CAP_PROP_AUTO_EXPOSURE = 1` (V4L2_CID_EXPOSURE_AUTO = V4L2_EXPOSURE_MANUAL) then
     `CAP_PROP_EXPOSURE = exposure` (V4L2_CID_EXPOSURE_ABSOLUTE, 100 us units); None leaves
-    the camera's auto exposure.
+    the camera's auto exposure. `buffers` is the V4L2 capture queue (`CAP_PROP_BUFFERSIZE`,
+    OpenCV's default 4): the camera drops frames once the grab thread is that many frames
+    late, so 8 at 60 fps rides out a 130 ms host stall.
     """
 
     def __init__(
@@ -130,9 +135,11 @@ class V4L2Source(FrameSource):
         height: int = 800,
         fps: float = 60.0,
         exposure: int | None = 50,
+        buffers: int = 8,
     ) -> None:
         self.path = _device_path(device)
         self.width, self.height, self.fps, self.exposure = width, height, fps, exposure
+        self.buffers = buffers
         self._cap: cv2.VideoCapture | None = None
 
     def describe(self) -> str:
@@ -175,7 +182,9 @@ class V4L2Source(FrameSource):
             )  # fmt: skip
 
     def _configure(self, cap: cv2.VideoCapture) -> None:
-        # FOURCC first: each format change restarts the stream with the current size.
+        # The queue first, then FOURCC: each change restarts the stream with what is set.
+        if not cap.set(cv2.CAP_PROP_BUFFERSIZE, self.buffers):
+            log.warning("%s: the driver refused %d capture buffers", self.describe(), self.buffers)
         cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
         cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)

@@ -68,6 +68,13 @@ def test_camera_source_may_be_a_path_and_rates_must_be_positive() -> None:
         parse_rig("[fsr]\nrate_hz = 0\n")
 
 
+def test_camera_capture_queue_defaults_to_eight_buffers_and_may_be_set() -> None:
+    assert parse_rig("[camera]\n").camera.buffers == 8  # 130 ms of grab-thread lateness at 60 fps
+    assert parse_rig("[camera]\nbuffers = 16\n").camera.buffers == 16
+    with pytest.raises(RigFileError, match=r"\[camera\] buffers must be positive"):
+        parse_rig("[camera]\nbuffers = 0\n")
+
+
 def test_missing_file_says_what_to_do(tmp_path: Path) -> None:
     with pytest.raises(RigFileError, match=r"rig file not found.*--sim"):
         load_rig(tmp_path / "nope.toml")
