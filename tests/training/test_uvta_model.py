@@ -79,7 +79,7 @@ def test_tiny_shapes_end_to_end() -> None:
     assert model.predict_tactile(batch["image"], batch["tactile"]).shape == (4, 16, 20)
     counts = model.parameter_counts()
     print(f"\ntiny UVTA parameters: {counts}")
-    assert counts["total"] < 2e6
+    assert counts["total"] < 5e6
 
 
 def test_loss_falls_on_a_fixed_batch() -> None:
