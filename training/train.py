@@ -370,7 +370,8 @@ def _evaluate(
     err = heldout_action_error(model, data.heldout, options.eval_frames, device=device)
     say(
         f"epoch {epoch}: held-out robot action error {err.normalised_mse:.4f} (normalised), "
-        f"wrist {err.wrist_mm:.1f} mm, joints {err.joints_rad:.3f} rad over {err.frames} frames"
+        f"wrist {err.wrist_mm:.1f} mm, joints {err.joints_rad:.3f} rad over {err.frames} frames; "
+        f"{err.shuffled_mse:.4f} with the observations shuffled between frames"
     )
     return err
 

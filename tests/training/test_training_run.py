@@ -12,10 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from training.checkpoint import load_checkpoint
 from training.config import load_config
-from training.train import ABLATIONS, TrainOptions, train
+from training.evaluate import heldout_action_error
+from training.model import UVTAPolicy
+from training.train import ABLATIONS, TrainOptions, prepare_data, train
+from training.unet1d import FiLMResBlock
 
 # Recording the simulated human episode and training take minutes on a busy 2-core machine.
 pytestmark = pytest.mark.timeout(900)
@@ -107,3 +111,23 @@ def test_ddp_under_torchrun(archives: list[Path], tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("trained 1 epochs") == 1  # rank 0 reports, rank 1 does not
     assert load_checkpoint(tmp_path / "run" / "checkpoints" / "epoch_0001").trainer_state
+
+
+def test_heldout_error_with_shuffled_observations(archives: list[Path], tmp_path: Path) -> None:
+    """The shuffled score moves with a policy that reads its inputs and not with one that
+    cannot (its FiLM layers cut from the observation), on the same sampling noise."""
+    options = _options(archives, tmp_path / "run", tmp_path / "cache")
+    data = prepare_data(options, options.config)
+    assert data.heldout is not None
+    torch.manual_seed(0)
+    model = UVTAPolicy(options.config.model)
+    reads = heldout_action_error(model, data.heldout, max_frames=24)
+    assert abs(reads.shuffled_mse - reads.normalised_mse) > 1e-4
+    step_dim = options.config.model.diffusion_step_embed_dim
+    with torch.no_grad():
+        for block in model.unet.modules():
+            if isinstance(block, FiLMResBlock):
+                block.film[1].weight[:, step_dim:] = 0.0
+    blind = heldout_action_error(model, data.heldout, max_frames=24)
+    assert blind.shuffled_mse == pytest.approx(blind.normalised_mse, rel=1e-5)
+    assert blind.as_dict()["shuffled_mse"] == blind.shuffled_mse

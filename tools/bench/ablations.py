@@ -6,7 +6,9 @@ Every variant is trained with `uvta-train`'s own loop (training.train) on the sa
 and the same held-out robot episodes, once per seed, and scored on those episodes by sampling
 action chunks with the EMA weights (training.evaluate). Prints mean +- std over seeds of the
 normalised action error (all 31 dims), the wrist translation error (mm) and the joint error
-(rad), and writes every run's numbers to --report as JSON. The numbers are what they are:
+(rad), the action error again with the observations shuffled between held-out frames (a
+policy that uses its inputs gets worse; one that ignores them does not), and writes every
+run's numbers to --report as JSON. The numbers are what they are:
 the task is not tuned to order them.
 """
 
@@ -49,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, help="override the config's learning rate")
     p.add_argument("--batch-size", type=int, help="override the config's batch size")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument(
+        "--first-seed", type=int, default=0, help="seeds run are first..first+seeds-1 (0)"
+    )
     p.add_argument("--holdout", type=int, default=6, help="held-out robot episodes (6)")
     p.add_argument("--variants", default=",".join(_ORDER), help="comma-separated ablations")
     p.add_argument(
@@ -74,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="uvta-ablations-") as tmp:
         for v in variants:
-            for seed in range(1 if v in single else args.seeds):
+            for seed in range(
+                args.first_seed, args.first_seed + (1 if v in single else args.seeds)
+            ):
                 cfg = dataclasses.replace(
                     base,
                     train=dataclasses.replace(
@@ -109,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{v:<24} seed {seed}: action error {row['normalised_mse']:.4f}, wrist "
                     f"{row['wrist_mm']:.1f} mm, joints {row['joints_rad']:.4f} rad "
-                    f"({row['minutes']:.1f} min)",
+                    f"({row['minutes']:.1f} min; {row['shuffled_mse']:.4f} with inputs shuffled)",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -119,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{base.train.batch_size}, {args.holdout} held-out robot episodes"
     )
     print(
-        f"{'variant':<24}{'seeds':>6}{'action error (norm.)':>24}{'wrist mm':>18}{'joints rad':>20}"
+        f"{'variant':<24}{'seeds':>6}{'action error (norm.)':>24}{'wrist mm':>18}"
+        f"{'joints rad':>20}{'inputs shuffled':>24}"
     )
     for v in variants:
         rows = [r for r in runs if r["variant"] == v]
@@ -130,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
 
         print(
             f"{v:<24}{len(rows):>6}{ms('normalised_mse', 4):>24}{ms('wrist_mm', 1):>18}"
-            f"{ms('joints_rad', 4):>20}"
+            f"{ms('joints_rad', 4):>20}{ms('shuffled_mse', 4):>24}"
         )
     return 0
 
