@@ -49,7 +49,7 @@ def test_tiny() -> None:
     m = cfg.model
     assert (m.image_size, m.patch_size, m.vit_embed_dim, m.vit_depth, m.vit_heads) == (
         64, 16, 64, 2, 2)  # fmt: skip
-    assert m.unet_widths == (64, 128, 256) and m.diffusion_step_embed_dim == 32
+    assert m.unet_widths == (64,) and m.diffusion_step_embed_dim == 32
     assert m.tactile_hidden == 64 and m.condition_dim == 84
     assert (m.action_dim, m.horizon, m.inference_steps) == (31, 16, 16)
     assert (cfg.train.batch_size, cfg.train.epochs) == (32, 5)
