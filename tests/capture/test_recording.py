@@ -30,6 +30,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
+import capture.recorder as recorder_module
 from calibration.store import RigCalibration
 from capture.episode import find_unfinished, is_finished, repair_episode
 from capture.recorder import EpisodeSummary, Recorder
@@ -536,7 +537,12 @@ def record_backlog(path: Path, n: int, wait_s: float) -> tuple[EpisodeSummary, i
         rec.close()
 
 
-def test_a_writer_behind_logs_diagnostics_at_the_arrival_it_reached(tmp_path: Path) -> None:
+def test_a_writer_behind_logs_diagnostics_at_the_arrival_it_reached(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Diagnostics every 20 ms instead of every second, so that some are written while the
+    # writer works through the backlog however fast this machine writes it.
+    monkeypatch.setattr(recorder_module, "_DIAG_INTERVAL_NS", 20 * MS)
     summary, offset, _ = record_backlog(tmp_path / "ep.mcap", 60_000, wait_s=60.0)
     ep = read_episode(tmp_path / "ep.mcap")
     rows = ep.topics[FSR]

@@ -365,13 +365,19 @@ def test_no_sync_from_the_adapter_is_reported() -> None:
 
 
 def test_stop_is_safe_twice_and_counts_cpu() -> None:
+    running: list[float] = []
+
     def scenario(nodes: EncoderNodes, drv: ExoDriver, samples: list[Sample]) -> None:
         assert wait_for(lambda: len(samples) >= 100)
+        # thread CPU time is counted in clock ticks (10 ms): wait until one has passed
+        assert wait_for(lambda: drv.health().cpu_s > 0, timeout=20.0)
+        running.append(drv.health().cpu_s)
 
     _, driver, _ = run_virtual(EmulatorConfig(), ExoConfig(), scenario)
     driver.stop()
     h = driver.health()
-    assert h.state == "stopped" and h.cpu_s > 0
+    # the threads have exited: their CPU time is kept, not lost with them
+    assert h.state == "stopped" and h.cpu_s >= running[0] > 0
 
 
 # -- driver over slcan, adapter in another process -------------------------------------------
