@@ -14,8 +14,7 @@ RrdRows = Callable[[Path], tuple[Counter, dict[str, tuple[int, int]]]]
 def rrd_rows() -> RrdRows:
     """Temporal rows per entity of an .rrd file and their capture-time range, as Rerun reads it."""
     import rerun as rr
-
-    from capture.rerun_log import TIMELINE
+    from uvta.capture.rerun_log import TIMELINE
 
     def read(rrd: Path) -> tuple[Counter, dict[str, tuple[int, int]]]:
         rows: Counter = Counter()

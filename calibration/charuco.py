@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from calibration.store import CalibrationError
+from uvta.rig_calibration import CalibrationError
 
 #: Dictionaries tried when the named one finds no marker, to tell the user which it is.
 COMMON_DICTIONARIES = (

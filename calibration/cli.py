@@ -14,14 +14,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from uvta.calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
+from uvta.calibration.devices import exo_command, fsr_command
+from uvta.calibration.extrinsics import HandEyeConfig, load_transform, wrist_transforms
+from uvta.calibration.intrinsics import CELL_NAMES, IntrinsicsConfig, load_intrinsics
+from uvta.calibration.pairing import PairingConfig
+from uvta.calibration.pipeline import run_extrinsics, run_intrinsics
 
-from calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
-from calibration.devices import exo_command, fsr_command
-from calibration.extrinsics import HandEyeConfig, load_transform, wrist_transforms
-from calibration.intrinsics import CELL_NAMES, IntrinsicsConfig, load_intrinsics
-from calibration.pairing import PairingConfig
-from calibration.pipeline import run_extrinsics, run_intrinsics
-from calibration.store import CalibrationError, update_section
+from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
 
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         "exo": lambda a: exo_command(a, _finish_for_devices(a)),
         "fsr": lambda a: fsr_command(a, _finish_for_devices(a)),
     }
-    from drivers.base import DeviceError
+    from uvta.drivers.base import DeviceError
 
     try:
         return commands[args.command](args)

@@ -1,6 +1,7 @@
 """`uvta-calibrate exo` and `fsr`: guided recordings from a live device or an episode.
 
-The math lives in `calibration.exo` and `calibration.fsr`; the guide in `calibration.guide`.
+The math lives in `uvta.calibration.exo` and `uvta.calibration.fsr`; the guide in
+`uvta.calibration.guide`.
 This module picks the source (the driver a rig file names, or an episode's stream and the
 `--at` windows), runs the steps, and hands the result to the rig calibration file.
 """
@@ -13,19 +14,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from uvta.calibration.episode_io import Episode
+from uvta.calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
+from uvta.calibration.fsr import GRAVITY, LoadStep, check_fsr
+from uvta.calibration.guide import DeviceSource, EpisodeWindows, Step, parse_windows, run_steps
 
-from calibration.episode_io import Episode
-from calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
-from calibration.fsr import GRAVITY, LoadStep, check_fsr
-from calibration.guide import DeviceSource, EpisodeWindows, Step, parse_windows, run_steps
-from calibration.store import CalibrationError
-from drivers.scene import FINGERS, JOINT_NAMES
+from uvta.hand import FINGERS, JOINT_NAMES
+from uvta.rig_calibration import CalibrationError
 
 Finish = Callable[[str, dict[str, Any], str], None]
 
 
 def _rig_section(path: Path, name: str) -> Any:
-    from capture.rig import RigFileError, load_rig
+    from uvta.capture.rig import RigFileError, load_rig
 
     try:
         rig = load_rig(path)
@@ -42,7 +43,7 @@ def _exo_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.exo_counts()
         return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
-    from drivers.exo import ExoConfig, ExoDriver
+    from uvta.drivers.exo import ExoConfig, ExoDriver
 
     s = _rig_section(args.rig, "exo")
     cfg = ExoConfig(
@@ -112,7 +113,7 @@ def _fsr_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.fsr_counts()
         return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
-    from drivers.fsr import FsrConfig, FsrDriver
+    from uvta.drivers.fsr import FsrConfig, FsrDriver
 
     s = _rig_section(args.rig, "fsr")
     driver = FsrDriver(FsrConfig(port=s.port, baudrate=s.baudrate, rate_hz=s.rate_hz))

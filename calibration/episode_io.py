@@ -1,6 +1,6 @@
 """Reading a recorded calibration episode: wrist images, tracker poses, exo and FSR streams.
 
-Episodes are the MCAP files `uvta-capture` writes (topic names in `capture.topics`); the
+Episodes are the MCAP files `uvta-capture` writes (topic names in `uvta.archive.topics`); the
 protobuf messages decode from the schemas inside the file. Times are the messages' capture
 timestamps (epoch ns), which all streams share.
 """
@@ -14,13 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from calibration.store import CalibrationError
-from capture.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic
+from uvta.archive.reader import ArchiveError, open_episode
+from uvta.archive.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic
+from uvta.rig_calibration import CalibrationError
 
 
 @dataclass
@@ -40,27 +38,15 @@ def _time_ns(msg: Any, fallback: int) -> int:
 
 
 class Episode:
-    """A calibration episode file, read topic by topic."""
+    """A calibration episode, read topic by topic through the archive reader."""
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
-            raise CalibrationError(f"--episode {self.path}: no such file")
         try:
-            with open(self.path, "rb") as f:
-                summary = make_reader(f).get_summary()
-        except (McapError, OSError, ValueError, EOFError) as e:
-            raise CalibrationError(
-                f"--episode {self.path}: not a readable MCAP episode ({e}); "
-                "if its recording was cut off, run uvta-repair on it first"
-            ) from None
-        if summary is None:
-            raise CalibrationError(
-                f"--episode {self.path}: the file has no summary (unfinished recording?); "
-                "run uvta-repair on it first"
-            )
-        counts = summary.statistics.channel_message_counts if summary.statistics else {}
-        self.message_counts = {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+            self._episode = open_episode(self.path)
+        except ArchiveError as e:
+            raise CalibrationError(f"--episode {e}") from None
+        self.message_counts = {t: info.count for t, info in self._episode.topics().items()}
         self._cache: dict[str, list[tuple[int, Any]]] = {}
 
     @property
@@ -79,24 +65,23 @@ class Episode:
     def preload(self, topics: list[str]) -> None:
         """Read several topics in one pass over the file (each pass decompresses it all)."""
         todo = [t for t in topics if t not in self._cache and self.count(t)]
-        if not todo:
-            return
-        got: dict[str, list[tuple[int, Any]]] = {t: [] for t in todo}
-        with open(self.path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, channel, message, decoded in reader.iter_decoded_messages(topics=todo):
-                got[channel.topic].append((_time_ns(decoded, message.publish_time), decoded))
-        self._cache.update(got)
+        if todo:
+            self._cache.update(self._read(todo))
+
+    def _read(self, topics: list[str]) -> dict[str, list[tuple[int, Any]]]:
+        got: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
+        try:
+            for m in self._episode.messages(topics):
+                got[m.topic].append((_time_ns(m.message, m.publish_time_ns), m.message))
+        except ArchiveError as e:
+            raise CalibrationError(f"--episode {e}") from None
+        return got
 
     def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
         """(capture time ns, decoded message) of `topic`, in log-time order."""
-        if topic in self._cache:
-            yield from self._cache[topic]
-            return
-        with open(self.path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, _, message, decoded in reader.iter_decoded_messages(topics=[topic]):
-                yield _time_ns(decoded, message.publish_time), decoded
+        if topic not in self._cache:
+            return iter(self._read([topic])[topic])
+        return iter(self._cache[topic])
 
     def require(self, topic: str, what: str, fix: str) -> None:
         """One-line error when the episode has no message on `topic`."""

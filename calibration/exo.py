@@ -1,7 +1,7 @@
 """Exoskeleton encoder zero offsets and directions from a few reference hand poses.
 
 The driver reads angle = direction * (wrap(count / 16384 * 2 pi) - zero) per joint
-(`drivers.exo_codec.ExoCalibration`). With the hand held in poses whose joint angles are
+(`uvta.drivers.exo_codec.ExoCalibration`). With the hand held in poses whose joint angles are
 known (flat, fist, ...), each joint's wrapped raw angles a_p and targets q_p give
 direction = the sign under which a_p - direction * q_p agrees across poses, and zero = the
 mean of a_p - direction * q_p. A joint the poses barely move keeps its prior direction.
@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from uvta.drivers.exo_codec import COUNTS_PER_TURN, N_JOINTS, ExoCalibration, wrap_angle
 
-from calibration.store import CalibrationError
-from drivers.exo_codec import COUNTS_PER_TURN, N_JOINTS, ExoCalibration, wrap_angle
-from drivers.scene import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
+from uvta.hand import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
+from uvta.rig_calibration import CalibrationError
 
 
 def _pose(**angles: float) -> np.ndarray:
@@ -28,7 +28,7 @@ def _pose(**angles: float) -> np.ndarray:
 
 _FIST_FINGERS = {
     f"{f}_{j}": v
-    for f in ("index", "middle", "ring", "pinky")
+    for f in ("index", "middle", "ring", "little")
     for j, v in (("MCP_FE", 1.4), ("PIP", 1.6), ("DIP", 1.1))
 }
 
@@ -56,7 +56,7 @@ REFERENCE_POSES = (
             thumb_CMC_AA=0.2,
             thumb_MCP_FE=0.8,
             thumb_IP=0.9,
-            pinky_CMC=0.2,
+            little_CMC=0.2,
             **_FIST_FINGERS,
         ),
     ),
@@ -69,7 +69,7 @@ REFERENCE_POSES = (
             index_MCP_AA=-0.3,
             middle_MCP_AA=-0.15,
             ring_MCP_AA=0.2,
-            pinky_MCP_AA=0.3,
+            little_MCP_AA=0.3,
         ),
     ),
     ReferencePose(

@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from uvta.calibration import fisheye
 
-from calibration import fisheye
-from calibration.store import CalibrationError
+from uvta.rig_calibration import CalibrationError
 
 HAND_EYE_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI,

@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from uvta.drivers.fsr_codec import ADC_MAX
 
-from drivers.scene import ADC_MAX, FINGERS
+from uvta.hand import FINGERS
 
 REGIONS = ("distal-radial", "distal-ulnar", "proximal-radial", "proximal-ulnar")
 CHANNEL_NAMES = tuple(f"{f}/{r}" for f in FINGERS for r in REGIONS)

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from calibration.store import CalibrationError
+from uvta.rig_calibration import CalibrationError
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class WindowSource(Protocol):
 
 
 class DeviceSource:
-    """Samples from a running driver (`drivers.base.Device`), `extract` picks the values."""
+    """Samples from a running driver (`uvta.drivers.base.Device`), `extract` picks the values."""
 
     interactive = True
 

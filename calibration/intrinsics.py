@@ -4,7 +4,7 @@
 fails on some inputs), so a rough K goes in with CALIB_USE_INTRINSIC_GUESS: the focal length
 under which an ideal equidistant lens fits the views best (a 1-D search over per-view PnP).
 OpenCV's result is then refined with a projection that also holds beyond 90 degrees off the
-axis (`calibration.fisheye.refine`), or, when OpenCV gives up on such points, the refinement
+axis (`uvta.calibration.fisheye.refine`), or, when OpenCV gives up on such points, the refinement
 starts from the guess. Views that fit far worse than the rest are dropped once.
 """
 
@@ -17,10 +17,10 @@ from typing import Any
 
 import cv2
 import numpy as np
+from uvta.calibration import fisheye
+from uvta.calibration.charuco import Detection
 
-from calibration import fisheye
-from calibration.charuco import Detection
-from calibration.store import CalibrationError
+from uvta.rig_calibration import CalibrationError
 
 CELL_NAMES = (
     ("top-left", "top", "top-right"),

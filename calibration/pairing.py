@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-
-from calibration.episode_io import PoseTrack
+from uvta.calibration.episode_io import PoseTrack
 
 
 @dataclass(frozen=True)

@@ -14,16 +14,22 @@ from typing import Any
 
 import cv2
 import numpy as np
+from uvta.calibration import fisheye
+from uvta.calibration.charuco import BoardDetector, Detection
+from uvta.calibration.episode_io import Episode
+from uvta.calibration.extrinsics import HandEyeConfig, HandEyeResult, HandEyeView, solve_hand_eye
+from uvta.calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate
+from uvta.calibration.pairing import PairingConfig, pair, static_pose
+from uvta.calibration.views import (
+    check_usable,
+    detect_all,
+    folder_images,
+    read_episode,
+    read_folder,
+)
 
-from calibration import fisheye
-from calibration.charuco import BoardDetector, Detection
-from calibration.episode_io import Episode
-from calibration.extrinsics import HandEyeConfig, HandEyeResult, HandEyeView, solve_hand_eye
-from calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate
-from calibration.pairing import PairingConfig, pair, static_pose
-from calibration.store import CalibrationError
-from calibration.views import check_usable, detect_all, folder_images, read_episode, read_folder
-from capture.topics import CAMERA_IMAGE, tracker_pose_topic
+from uvta.archive.topics import CAMERA_IMAGE, tracker_pose_topic
+from uvta.rig_calibration import CalibrationError
 
 
 def _folder_id(paths: list[Path]) -> str:

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from uvta.calibration.charuco import BoardDetector, Detection, guess_dictionary
+from uvta.calibration.episode_io import Episode
 
-from calibration.charuco import BoardDetector, Detection, guess_dictionary
-from calibration.episode_io import Episode
-from calibration.store import CalibrationError
+from uvta.rig_calibration import CalibrationError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 

@@ -8,7 +8,6 @@ import logging
 import os
 import queue
 import re
-import secrets
 import signal
 import sys
 import threading
@@ -18,15 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
+from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.rig import RigFileError, load_rig
+from uvta.capture.setup import RigSession, named, open_named_rig, open_rig
+from uvta.capture.status import StatusLine, print_summary
+from uvta.drivers.base import DeviceError
 
-from calibration.store import CalibrationError, RigCalibration
-from capture.episode import find_unfinished, repair_episode
-from capture.live import LiveView, ViewerError, builder_for, open_live
-from capture.recorder import EpisodeSummary, Recorder
-from capture.rig import RigFileError, load_rig
-from capture.setup import RigSession, open_rig, software_version
-from capture.status import StatusLine, print_summary
-from drivers.base import DeviceError
+from uvta.archive.layout import episode_path, find_unfinished
+from uvta.archive.writer import repair_episode
+from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 
@@ -125,7 +125,7 @@ def _load_calibration(args: argparse.Namespace, session: RigSession) -> RigCalib
 
 def _live_retarget() -> Callable[[np.ndarray], np.ndarray]:
     """Exo angles -> Sharpa joints for the live view's hand (its own solver instance)."""
-    from ik import SharpaIK, load_exo
+    from uvta.ik import SharpaIK, load_exo
 
     exo, ik = load_exo(), SharpaIK()
     return lambda angles: ik.solve(exo.fingertips(angles))
@@ -156,26 +156,6 @@ def _stdin_reader(ctl: _Control) -> None:
     ctl.keys.put("q")  # EOF: quit
 
 
-def episode_path(args: argparse.Namespace, now: dt.datetime) -> tuple[str, Path]:
-    episode_id = f"{now:%Y%m%dT%H%M%S}_{secrets.token_hex(2)}"
-    return episode_id, args.out / args.task / f"{now:%Y%m%d}" / f"{episode_id}.mcap"
-
-
-def _wait_for_scene_cycle(session: RigSession, ctl: _Control, lead_s: float = 0.3) -> None:
-    """Simulated rig, unattended: start the episode just before the scripted demonstration's
-    next cycle, as an operator starts recording before reaching, so that each episode begins
-    with an open, untouched hand (the tactile baseline)."""
-    if session.sim is None:
-        return
-    from drivers.scene import SceneConfig
-
-    cycle_ns = int(SceneConfig().cycle_s * 1e9)
-    now = time.monotonic_ns()
-    start = session.sim.scene_t0_ns - int(lead_s * 1e9)
-    start += -(-(now - start) // cycle_ns) * cycle_ns  # the next cycle start at or after now
-    ctl.stop.wait((start - now) / 1e9)
-
-
 def _record_one(
     args: argparse.Namespace,
     rec: Recorder,
@@ -186,7 +166,7 @@ def _record_one(
     status: StatusLine,
 ) -> EpisodeSummary:
     now = dt.datetime.now().astimezone()
-    episode_id, path = episode_path(args, now)
+    episode_id, path = episode_path(args.out, args.task, now)
     metadata = session.metadata(
         task=args.task,
         episode_id=episode_id,
@@ -218,11 +198,8 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     _repair_unfinished(args.out)
     if args.robot:
-        from capture.robot_sim import record_robot_episodes
-
-        return record_robot_episodes(args)
-    rig = None if args.sim else load_rig(args.rig)
-    session = open_rig(rig, sim_seed=args.seed if args.sim else None)
+        return named("robot_episodes")(args)
+    session = open_named_rig("sim", seed=args.seed) if args.sim else open_rig(load_rig(args.rig))
     calibration = _load_calibration(args, session)
     if calibration is None:
         print(
@@ -257,7 +234,8 @@ def run(args: argparse.Namespace) -> int:
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
         if args.episodes is not None:
             for _ in range(args.episodes):
-                _wait_for_scene_cycle(session, ctl)
+                if session.sim is not None:  # start just before a scripted cycle
+                    session.sim.wait_for_cycle(ctl.stop)
                 if ctl.stop.is_set():
                     break
                 until = time.monotonic() + args.duration
@@ -317,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-__all__ = ["build_parser", "main", "run", "software_version"]
+__all__ = ["build_parser", "main", "run"]
 
 if __name__ == "__main__":
     sys.exit(main())

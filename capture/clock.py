@@ -1,4 +1,4 @@
-"""Per-stream capture-time estimation on the one host clock (DESIGN.md section 4).
+"""Per-stream capture-time estimation on the one host clock (docs/conventions.md, "Time").
 
 Arrival time is not capture time: USB and CAN delivery add a delay that is never negative and
 often large (batching, scheduling). The device's own counter is regular but runs on its own

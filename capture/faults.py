@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from capture.schema import FaultWindowMsg, set_time
+from uvta.archive.schema import FaultWindowMsg, set_time
 
 MERGE_NS = 500_000_000  # losses of one stream closer than this are one fault window
 SILENCE_NS = 250_000_000  # no sample for this long (and 10 periods) is a loss of data

@@ -26,9 +26,8 @@ from typing import TextIO
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-
-from calibration.store import RigCalibration
-from capture.rerun_log import (
+from uvta.capture.messages import MessageBuilder
+from uvta.capture.rerun_log import (
     LIVE_RATES,
     Decimator,
     DeviceStatus,
@@ -37,8 +36,7 @@ from capture.rerun_log import (
     Retarget,
     blueprint,
 )
-from capture.topics import MessageBuilder
-from capture.viewer import (
+from uvta.capture.viewer import (
     ViewerError,
     ViewerServer,
     check_viewer_url,
@@ -48,7 +46,7 @@ from capture.viewer import (
     spawn_viewer,
     viewer_reachable,
 )
-from drivers.base import (
+from uvta.drivers.base import (
     CameraFrame,
     Device,
     ExoReading,
@@ -57,6 +55,8 @@ from drivers.base import (
     TrackerPose,
     thread_cpu_seconds,
 )
+
+from uvta.rig_calibration import RigCalibration
 
 log = logging.getLogger(__name__)
 

@@ -22,12 +22,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from capture.clock import CaptureClock, ClockConfig
-from capture.episode import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
-from capture.faults import MERGE_NS, Faults, FaultWindow, StreamWatch
-from capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
-from capture.retarget import messages as retarget_messages
-from capture.schema import (
+from uvta.capture.clock import CaptureClock, ClockConfig
+from uvta.capture.faults import MERGE_NS, Faults, FaultWindow, StreamWatch
+from uvta.capture.messages import MessageBuilder
+from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
+from uvta.capture.retarget import messages as retarget_messages
+from uvta.drivers.base import Device, ExoReading, Health, Sample, TrackerPose
+
+from uvta.archive.schema import (
     DeviceHealth,
     Diagnostics,
     KeyValue,
@@ -35,8 +37,8 @@ from capture.schema import (
     SharpaJoints,
     set_time,
 )
-from capture.topics import DIAGNOSTICS, MessageBuilder
-from drivers.base import Device, ExoReading, Health, Sample, TrackerPose
+from uvta.archive.topics import DIAGNOSTICS
+from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 
 log = logging.getLogger(__name__)
 

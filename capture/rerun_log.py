@@ -16,9 +16,11 @@ from typing import Any
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from uvta.drivers.fsr_codec import ADC_MAX
+from uvta.ik import load_exo, load_hand
 
-from capture.topics import CAMERA, CAMERA_IMAGE, DIAGNOSTICS, EXO, FSR, TF, WRIST
-from drivers.scene import ADC_MAX, FINGER_JOINTS, FINGERS, JOINT_NAMES, finger_points
+from uvta.archive.topics import CAMERA, CAMERA_IMAGE, DIAGNOSTICS, EXO, FSR, TF, WRIST
+from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_NAMES
 
 APP_ID = "uvta"
 TIMELINE = "capture_time"
@@ -236,6 +238,10 @@ class RerunLogger:
         self.rec = rec
         self.rates = rates
         self.retarget = retarget  # the IK hook; None draws no Sharpa hand
+        # Both hands are drawn from the real kinematic models: the exoskeleton's chains from its
+        # encoders, the Sharpa hand's from its URDF (palm frame).
+        self._exo_model = load_exo()
+        self._hand_model = load_hand()
         self._image = Decimator(rates.image_hz)
         self._series = Decimator(rates.series_hz)
         self._spatial = Decimator(rates.spatial_hz)
@@ -367,22 +373,24 @@ class RerunLogger:
             self._series_row(JOINTS, t, angles)
         if spatial:
             self.at_time(t)
-            pts = finger_points(angles)
+            pts = self._exo_model.chain_points(angles)
             self.rec.log(EXO_HAND, rr.LineStrips3D.from_fields(strips=pts))
             p = self._pressure
             radii = (0.004 + 0.008 * p).astype(np.float32)
-            tips = rr.Points3D.from_fields(positions=pts[:, -1, :], radii=radii, colors=_rgba(p))
+            ends = np.array([c[-1] for c in pts])
+            tips = rr.Points3D.from_fields(positions=ends, radii=radii, colors=_rgba(p))
             self.rec.log(EXO_TIPS, tips)
             if self.retarget is not None:
                 q = np.asarray(self.retarget(angles), dtype=float)
-                # Stand-in drawing (the scene's planar chains) until the URDF is drawn here.
-                self.rec.log(SHARPA_HAND, rr.LineStrips3D.from_fields(strips=finger_points(q)))
+                strips = self._hand_model.chain_points(q)
+                self.rec.log(SHARPA_HAND, rr.LineStrips3D.from_fields(strips=strips))
                 self._series_row(SHARPA_JOINTS, t, q)
         self.logged += 1
 
     def _log_hand_style(self, entity: str, rgb: np.ndarray) -> None:
         # The palm and the colours never change: static, so that each update is the strips only.
-        bases = finger_points(np.zeros(len(JOINT_NAMES)))[:, 0, :]
+        model = self._exo_model.chain_points if entity == EXO_HAND else self._hand_model.chain_points
+        bases = np.array([c[1] for c in model(np.zeros(len(JOINT_NAMES)))])
         palm = np.vstack([[0.0, 0.0, 0.0], bases, [0.0, 0.0, 0.0]])
         grey = np.array([180, 180, 180], np.uint8)
         self.rec.log(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import TextIO
 
-from capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.recorder import EpisodeSummary, Recorder
 
 
 class StatusLine:

@@ -1,6 +1,6 @@
 """Rig device drivers, one module per device, each with its wire-protocol emulator beside it."""
 
-from drivers.base import (
+from uvta.drivers.base import (
     CameraFrame,
     CounterUnwrapper,
     Device,

@@ -1,7 +1,7 @@
 """Wrist fisheye camera: V4L2 MJPG capture through OpenCV, the camera's JPEG bytes untouched.
 
 `FisheyeCamera` runs one grab thread over any `FrameSource`: the real `V4L2Source` here, or
-the emulated sources in `drivers.camera_emulator`. Everything past `read()` (capture
+the emulated sources in `uvta.sim.camera_emulator`. Everything past `read()` (capture
 timestamps, dropped-frame and stall detection, JPEG checks, reopening) is shared, so the
 tests exercise the same code the rig runs.
 
@@ -20,8 +20,15 @@ import threading
 from dataclasses import dataclass
 
 import cv2
-
-from drivers.base import CameraFrame, Device, DeviceError, Health, Sample, SampleSink, monotonic_ns
+from uvta.drivers.base import (
+    CameraFrame,
+    Device,
+    DeviceError,
+    Health,
+    Sample,
+    SampleSink,
+    monotonic_ns,
+)
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Exoskeleton encoders over CAN: `ExoDriver` on any python-can bus.
 
-The codec lives in `drivers.exo_codec`, the grouping of TPDOs into samples and the per-node
-silence watch in `drivers.exo_assembly`.
+The codec lives in `uvta.drivers.exo_codec`, the grouping of TPDOs into samples and the per-node
+silence watch in `uvta.drivers.exo_assembly`.
 
 Sample times: with `send_sync` the driver stamps `device_time_ns` with the host clock at the
 moment it hands the SYNC to the bus (the encoders have no clock of their own; this is when
@@ -21,10 +21,9 @@ from typing import Any
 
 import can
 from can.interfaces.slcan import slcanBus
-
-from drivers.base import Device, DeviceError, Sample, SampleSink, monotonic_ns
-from drivers.exo_assembly import Assembler, NodeWatch, bus_error_name
-from drivers.exo_codec import (
+from uvta.drivers.base import Device, DeviceError, Sample, SampleSink, monotonic_ns
+from uvta.drivers.exo_assembly import Assembler, NodeWatch, bus_error_name
+from uvta.drivers.exo_codec import (
     HEARTBEAT_BASE,
     NODES,
     SYNC_COUNTER_MAX,

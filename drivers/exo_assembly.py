@@ -10,9 +10,8 @@ import collections
 from collections.abc import Sequence
 
 import numpy as np
-
-from drivers.base import ExoReading, Sample, monotonic_ns
-from drivers.exo_codec import (
+from uvta.drivers.base import ExoReading, Sample, monotonic_ns
+from uvta.drivers.exo_codec import (
     _MASK14,
     N_JOINTS,
     NMT_OPERATIONAL,

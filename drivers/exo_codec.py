@@ -1,7 +1,7 @@
 """Exoskeleton CAN codec: SYNC, TPDO1 and heartbeat frames, and the encoder calibration.
 
-Wire protocol (DESIGN.md section 3): the host sends SYNC (COB-ID 0x080, one byte: the CANopen
-SYNC counter, 1..240 then back to 1); each node n answers TPDO1 on 0x180+n with byte 0 = the
+Wire protocol (docs/protocols.md, "Exoskeleton"): the host sends SYNC (COB-ID 0x080, one
+byte: the CANopen SYNC counter, 1..240 then back to 1); each node n answers TPDO1 on 0x180+n with byte 0 = the
 counter it latched and bytes 1-7 = a 56-bit little-endian integer of four 14-bit counts. Nodes
 send a heartbeat on 0x700+n at 1 Hz. Node n carries joints 4(n-1).. in Sharpa order.
 """
@@ -17,8 +17,7 @@ from typing import Any
 
 import can
 import numpy as np
-
-from drivers.base import DeviceError
+from uvta.drivers.base import DeviceError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -156,7 +155,7 @@ class ExoCalibration:
         if joints is not None and tuple(joints) != _joint_names():
             raise DeviceError(
                 "exo", where, "joints differ from the Sharpa reference order",
-                "list drivers.scene.JOINT_NAMES in order, or leave 'joints' out",
+                "list uvta.hand.JOINT_NAMES in order, or leave 'joints' out",
             )  # fmt: skip
         for key in ("zero", "direction"):
             if key not in doc:
@@ -181,7 +180,7 @@ class ExoCalibration:
 
 
 def _joint_names() -> tuple[str, ...]:
-    from drivers.scene import JOINT_NAMES  # here, not at the top: the scene pulls in scipy
+    from uvta.hand import JOINT_NAMES
 
     return JOINT_NAMES
 

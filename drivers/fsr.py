@@ -1,7 +1,7 @@
 """The FSR fingertip ADC board over serial: `FsrDriver`.
 
 The board streams samples from power-up; commands are sent but replies are never waited for
-(older firmware ignores them). The wire format is in `drivers.fsr_codec`.
+(older firmware ignores them). The wire format is in `uvta.drivers.fsr_codec`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ import time
 from dataclasses import dataclass
 
 import serial
-
-from drivers.base import (
+from uvta.drivers.base import (
     CounterUnwrapper,
     Device,
     DeviceError,
@@ -25,7 +24,7 @@ from drivers.base import (
     Sample,
     SampleSink,
 )
-from drivers.fsr_codec import (
+from uvta.drivers.fsr_codec import (
     OP_SET_RATE,
     OP_START,
     FrameDecoder,

@@ -1,7 +1,7 @@
 """The FSR board's wire format: frame codec and the resynchronising stream decoder.
 
 Little-endian frames ending in a CRC-16/CCITT-FALSE over the bytes before it, COBS-encoded
-and terminated by 0x00 (DESIGN.md section 3).
+and terminated by 0x00 (docs/protocols.md, "FSR board").
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ VERSION = 1
 TYPE_SAMPLE, TYPE_STATUS, TYPE_REPLY, TYPE_COMMAND = 1, 2, 3, 4
 OP_START, OP_STOP, OP_SET_RATE, OP_PING = 1, 2, 3, 4
 N_TAXELS = 20
+ADC_MAX = 4095  # the board's 12-bit ADC full scale
 
 _HEAD = struct.Struct("<BBHI")  # version, type, seq, t_dev_us; 20 counts follow
 _COMMAND = struct.Struct("<BBHBI")

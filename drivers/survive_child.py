@@ -35,15 +35,15 @@ from multiprocessing.connection import Connection
 from multiprocessing.connection import wait as wait_ready
 from typing import Any
 
-from drivers.base import DeviceError, SampleSink, monotonic_ns
-from drivers.tracker import TrackerConfig, TrackerSource
+from uvta.drivers.base import DeviceError, SampleSink, monotonic_ns
+from uvta.drivers.tracker import TrackerConfig, TrackerSource
 
 log = logging.getLogger(__name__)
 
 PoseRecord = tuple  # (serial, t_dev_ns, px, py, pz, qx, qy, qz, qw, tracking)
 
 EXIT_USER_ERROR = 2
-SURVIVE_TARGET = "drivers.survive_child:run_survive"
+SURVIVE_TARGET = "uvta.drivers.survive_child:run_survive"
 
 
 class ChildError(Exception):
@@ -291,7 +291,7 @@ class ChildTrackerSource(TrackerSource):
     def _spawn(self) -> _Child:
         ours, theirs = socket.socketpair()
         fd = theirs.fileno()
-        cmd = [sys.executable, "-c", "from drivers.survive_child import main; main()"]
+        cmd = [sys.executable, "-c", "from uvta.drivers.survive_child import main; main()"]
         cmd += [str(fd), self._target, json.dumps(self._options)]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p or os.getcwd() for p in sys.path)}
         proc = subprocess.Popen(cmd, pass_fds=(fd,), env=env, stdin=subprocess.DEVNULL)

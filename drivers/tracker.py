@@ -2,21 +2,21 @@
 
 Two trackers, "reference" on the table and "wrist", report poses in the tracking system's own
 frame (`lighthouse`); the reference -> wrist pose is capture's business, not this module's.
-libsurvive runs in a child process (`drivers.survive_child`) so that its crashes cannot take
+libsurvive runs in a child process (`uvta.drivers.survive_child`) so that its crashes cannot take
 the recorder down: the parent reads pose records from a pipe, notices a dead child at once and
 restarts it with backoff.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-
-from drivers.base import (
+from uvta.drivers.base import (
     Device,
     DeviceError,
     Health,
@@ -26,13 +26,16 @@ from drivers.base import (
     monotonic_ns,
 )
 
-if TYPE_CHECKING:
-    from drivers.scene import Scene
-
 log = logging.getLogger(__name__)
 
 ROLES = ("reference", "wrist")
-BACKENDS = ("survive", "synthetic", "replay")
+#: Tracker backends by name, imported on first use (python-can's BACKENDS idea): the backends
+#: build on this module, so it names them instead of importing them. Emulated sources (uvta.sim)
+#: are built directly by the simulated rig.
+BACKENDS = {
+    "survive": ("uvta.drivers.survive_child", "SurviveTrackerSource"),
+    "replay": ("uvta.drivers.tracker_replay", "ReplayTrackerSource"),
+}
 _RATE_WINDOW_NS = 1_000_000_000
 
 
@@ -41,7 +44,7 @@ class TrackerConfig:
     """Which tracker is which, and how poses are obtained."""
 
     roles: dict[str, str]  # serial -> role ("reference" | "wrist"), both roles required
-    backend: str = "survive"  # survive | synthetic | replay
+    backend: str = "survive"  # a BACKENDS name, or "emulated" for a uvta.sim source
     tracking_loss_timeout_s: float = 0.25  # no tracked pose for longer -> role lost
     survive_args: list[str] = field(default_factory=list)  # libsurvive options, e.g. "--v"
     survive_path: str | None = None  # folder holding pysurvive, put on the child's sys.path
@@ -49,7 +52,7 @@ class TrackerConfig:
     stream_prefix: str = "tracker"
 
     def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
+        if self.backend not in (*BACKENDS, "emulated"):
             raise DeviceError(
                 "tracker",
                 "backend",
@@ -244,21 +247,14 @@ class TrackerSource(Device):
             self._health.state = "stopped"
 
 
-def open_tracker_source(config: TrackerConfig, scene: Scene | None = None) -> TrackerSource:
-    """The tracker source `config.backend` names (synthetic poses follow `scene`)."""
-    # the backends build on this module, so they are imported here, not at the top
-    if config.backend == "survive":
-        from drivers.survive_child import SurviveTrackerSource
-
-        return SurviveTrackerSource(config)
-    from drivers import tracker_emulator
-
-    if config.backend == "synthetic":
-        from drivers.scene import Scene
-
-        return tracker_emulator.SyntheticTrackerSource(scene or Scene(), config=config)
-    if not config.replay_path:
+def open_tracker_source(config: TrackerConfig) -> TrackerSource:
+    """The tracker source `config.backend` names."""
+    if config.backend not in BACKENDS:
         raise DeviceError(
-            "tracker", "replay_path", "backend 'replay' needs a pose file", "set replay_path"
+            "tracker",
+            "backend",
+            f"no backend {config.backend!r} to open",
+            "use " + ", ".join(BACKENDS),
         )
-    return tracker_emulator.ReplayTrackerSource(config.replay_path, config)
+    module, name = BACKENDS[config.backend]
+    return getattr(importlib.import_module(module), name)(config)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from drivers.scene import JOINT_NAMES
+from uvta.hand import JOINT_NAMES
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from uvta.ik.hand import rotation4, urdf_transform
 
-from drivers.scene import FINGERS, JOINT_NAMES
-from ik.hand import rotation4, urdf_transform
+from uvta.hand import FINGERS, JOINT_NAMES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -99,6 +99,21 @@ class ExoModel:
     def fingertips(self, angles: np.ndarray, frame: str = "palm") -> np.ndarray:
         """Fingertip positions (..., 5, 3), metres, in "palm" or "exo"."""
         return self.fingertip_poses(angles, frame)[..., :3, 3]
+
+    def chain_points(self, angles: np.ndarray) -> list[np.ndarray]:
+        """Per finger, the joint positions from its base to the fingertip (k, 3), palm frame:
+        the exoskeleton as a viewer draws it, for one angle vector (22,)."""
+        a = np.asarray(angles, dtype=np.float64).reshape(N_ENCODERS)
+        out = []
+        for finger in self.fingers:
+            t = self.palm_T_exo @ finger.base
+            pts = [t[:3, 3]]
+            for j in finger.joints:
+                t = t @ rotation4(j.axis, j.gain * (a[j.encoder] - j.zero)) @ _translation(j.link)
+                pts.append(t[:3, 3])
+            pts.append((t @ _translation(finger.tip))[:3, 3])
+            out.append(np.array(pts))
+        return out
 
 
 def load_exo(path: str | Path | None = None) -> ExoModel:

@@ -16,9 +16,13 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
-from ik.compiled import BufferedFunction, casadi_library_flags, compile_function, compiler_available
-from ik.problem import Problem
+from uvta.ik.compiled import (
+    BufferedFunction,
+    casadi_library_flags,
+    compile_function,
+    compiler_available,
+)
+from uvta.ik.problem import Problem
 
 REGULARISATION = 1e-6  # mm^2/rad^2 on the Hessian diagonal, so a straight finger stays solvable
 

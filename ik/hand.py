@@ -3,7 +3,7 @@
 The project's own description is `sharpa_wave.urdf` beside this file; any URDF with the same
 joint and fingertip names (the vendor's full description, for one) loads the same way. The
 parsed chains are the single source of the kinematics: the NumPy FK here, the CasADi FK in
-`ik.symbolic` and the pytorch-kinematics chain all come from the same file.
+`uvta.ik.symbolic` and the pytorch-kinematics chain all come from the same file.
 """
 
 from __future__ import annotations
@@ -16,14 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from drivers.scene import JOINT_NAMES
+from uvta.hand import FINGERS, JOINT_NAMES, VENDOR_FINGER_WORDS
 
 DEFAULT_URDF = Path(__file__).with_name("sharpa_wave.urdf")
 #: Prefix of the right hand's joint and link names in the Sharpa descriptions.
 PREFIX = "right_"
-#: Fingertip frame of each finger (drivers.scene.FINGERS order), without the prefix.
-TIP_LINKS = ("thumb_fingertip", "index_fingertip", "middle_fingertip", "ring_fingertip",
-             "pinky_fingertip")  # fmt: skip
+#: Fingertip frame of each finger (uvta.hand.FINGERS order), without the prefix.
+TIP_LINKS = tuple(f"{f}_fingertip" for f in FINGERS)
 ROOT_LINK = "hand_C_MC"  # the palm frame
 
 
@@ -53,6 +52,9 @@ class HandModel:
     lower: np.ndarray  # (22,) rad
     upper: np.ndarray  # (22,) rad
     chains: tuple[tuple[Step, ...], ...]  # per finger, root to fingertip
+    #: Joint and fingertip link names as the file spells them (the vendor's say "pinky").
+    file_joint_names: tuple[str, ...] = ()
+    file_tip_links: tuple[str, ...] = ()
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Fingertip poses (..., 5, 4, 4) in the palm frame for joint vectors q (..., 22)."""
@@ -67,6 +69,22 @@ class HandModel:
                 if step.joint >= 0:
                     t = t @ rotation4(step.axis, q[..., step.joint])
             out[..., f, :, :] = t
+        return out
+
+    def chain_points(self, q: np.ndarray) -> list[np.ndarray]:
+        """Per finger, the joint positions from the palm to the fingertip (k, 3), palm frame:
+        the hand as a viewer draws it, for one joint vector (22,)."""
+        q = np.asarray(q, dtype=np.float64).reshape(len(self.joint_names))
+        out = []
+        for chain in self.chains:
+            t = np.eye(4)
+            pts = [t[:3, 3].copy()]
+            for step in chain:
+                t = t @ step.origin
+                if step.joint >= 0:
+                    t = t @ rotation4(step.axis, q[step.joint])
+                pts.append(t[:3, 3].copy())
+            out.append(np.array(pts))
         return out
 
     def tips(self, q: np.ndarray) -> np.ndarray:
@@ -87,11 +105,21 @@ class HandModel:
 
     def torch_joint_order(self) -> list[str]:
         """URDF joint names in the reference order, as the torch chain names them."""
-        return [PREFIX + n for n in self.joint_names]
+        return list(self.file_joint_names)
 
     def torch_tip_frames(self) -> list[str]:
         """Fingertip link names, finger order thumb..little, as the torch chain names them."""
-        return [PREFIX + n for n in TIP_LINKS]
+        return list(self.file_tip_links)
+
+
+def _spelled(name: str, names_in_file: set[str]) -> str:
+    """`name` with the hand's prefix as the file spells it: ours, or the vendor's finger word."""
+    ours = PREFIX + name
+    if ours not in names_in_file:
+        for word, theirs in VENDOR_FINGER_WORDS.items():
+            if PREFIX + name.replace(word, theirs) in names_in_file:
+                return PREFIX + name.replace(word, theirs)
+    return ours
 
 
 def load_hand(urdf: str | Path | None = None) -> HandModel:
@@ -109,7 +137,7 @@ def load_hand(urdf: str | Path | None = None) -> HandModel:
         j = _parse_joint(el, path)
         joints[j["name"]] = j
         by_child[j["child"]] = j
-    index = {PREFIX + n: i for i, n in enumerate(JOINT_NAMES)}
+    index = {_spelled(n, set(joints)): i for i, n in enumerate(JOINT_NAMES)}
     missing = [n for n in index if n not in joints]
     if missing:
         raise HandModelError(
@@ -124,14 +152,15 @@ def load_hand(urdf: str | Path | None = None) -> HandModel:
             f"hand model {path}: joint {bad[0]} has no usable <limit lower upper>; "
             "the IK needs every joint's limits"
         )
-    chains = tuple(_chain(PREFIX + tip, by_child, index, path) for tip in TIP_LINKS)
+    tips = tuple(_spelled(tip, set(by_child)) for tip in TIP_LINKS)
+    chains = tuple(_chain(tip, by_child, index, path) for tip in tips)
     used = sorted(s.joint for c in chains for s in c if s.joint >= 0)
     if used != list(range(len(JOINT_NAMES))):
         raise HandModelError(
             f"hand model {path}: the fingertip chains do not use each of the 22 joints once; "
             "check the joints' parent and child links"
         )
-    return HandModel(path, JOINT_NAMES, lower, upper, chains)
+    return HandModel(path, JOINT_NAMES, lower, upper, chains, tuple(index), tips)
 
 
 def _parse_joint(el: ET.Element, path: Path) -> dict[str, Any]:

@@ -5,9 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
-
-from ik.config import SolverSettings
-from ik.problem import Problem
+from uvta.ik.config import SolverSettings
+from uvta.ik.problem import Problem
 
 
 @dataclass(frozen=True)
@@ -32,7 +31,7 @@ def build_nlp(problem: Problem, name: str, settings: SolverSettings) -> Nlp:
                 "max_wall_time": 0.2,  # bounded time per frame, even on a bad frame
             },
         }
-    elif name == "sqpmethod":  # as DESIGN.md measured it: pass the full symmetric J'J
+    elif name == "sqpmethod":  # measured: sqpmethod wants the full symmetric J'J
         jac = ca.jacobian(pr.residual, pr.q)
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
         gn = ca.Function("gn_hess_lag", [pr.q, pr.p, lam_f, lam_g], [lam_f * (jac.T @ jac)])

@@ -3,7 +3,7 @@
 Parameters p, packed by `pack_params`: the five target fingertip positions (m, palm frame),
 five target fingertip directions (unit, zero when unknown), the direction switch (0 or 1)
 and the reference joint vector for the temporal term (the previous solution). Terms, each a
-block of r (millimetre units, see `ik.config`):
+block of r (millimetre units, see `uvta.ik.config`):
 
 - fingertip positions;
 - thumb-to-finger vectors, weighted up as the target pinch closes, so that a human pinch
@@ -19,10 +19,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-
-from ik.config import RetargetConfig
-from ik.hand import HandModel
-from ik.symbolic import fingertip_frames
+from uvta.ik.config import RetargetConfig
+from uvta.ik.hand import HandModel
+from uvta.ik.symbolic import fingertip_frames
 
 N_PARAMS = 15 + 15 + 1 + 22
 MM = 1000.0  # residuals in millimetres

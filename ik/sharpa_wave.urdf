@@ -6,7 +6,7 @@
      fingertip pad frame and right_<finger>_fingertip the fingertip point (z along the
      distal phalanx, x palmar). Every revolute joint turns about its frame's z axis.
      Joint order: thumb CMC_FE, CMC_AA, MCP_FE, MCP_AA, IP; index, middle, ring MCP_FE,
-     MCP_AA, PIP, DIP; pinky CMC, MCP_FE, MCP_AA, PIP, DIP. -->
+     MCP_AA, PIP, DIP; little CMC, MCP_FE, MCP_AA, PIP, DIP. -->
 <robot name="sharpa_wave_right_kinematics">
   <link name="right_hand_C_MC"/>
 
@@ -202,57 +202,57 @@
     <origin xyz="0 -0.0260092574262503 0" rpy="1.5707963267949 1.5707963267949 0"/>
   </joint>
 
-  <!-- pinky -->
-  <link name="right_pinky_MC"/>
-  <joint name="right_pinky_CMC" type="revolute">
+  <!-- little -->
+  <link name="right_little_MC"/>
+  <joint name="right_little_CMC" type="revolute">
     <parent link="right_hand_C_MC"/>
-    <child link="right_pinky_MC"/>
+    <child link="right_little_MC"/>
     <origin xyz="0.01136 -0.0263 0.0869" rpy="0 0 3.1416"/>
     <axis xyz="0 0 1"/>
     <limit lower="0" upper="0.2618" effort="0.5285" velocity="35.07416159"/>
   </joint>
-  <link name="right_pinky_MCP_VL"/>
-  <joint name="right_pinky_MCP_FE" type="revolute">
-    <parent link="right_pinky_MC"/>
-    <child link="right_pinky_MCP_VL"/>
+  <link name="right_little_MCP_VL"/>
+  <joint name="right_little_MCP_FE" type="revolute">
+    <parent link="right_little_MC"/>
+    <child link="right_little_MCP_VL"/>
     <origin xyz="0.00836 0.0048 0" rpy="1.5708 -1.5708 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-0.17453293" upper="1.5708" effort="1.864" velocity="16.07692878"/>
   </joint>
-  <link name="right_pinky_PP"/>
-  <joint name="right_pinky_MCP_AA" type="revolute">
-    <parent link="right_pinky_MCP_VL"/>
-    <child link="right_pinky_PP"/>
+  <link name="right_little_PP"/>
+  <joint name="right_little_MCP_AA" type="revolute">
+    <parent link="right_little_MCP_VL"/>
+    <child link="right_little_PP"/>
     <origin xyz="0 0 0" rpy="-1.5708 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="-0.3491" upper="0.3491" effort="1.864" velocity="16.07692878"/>
   </joint>
-  <link name="right_pinky_MP"/>
-  <joint name="right_pinky_PIP" type="revolute">
-    <parent link="right_pinky_PP"/>
-    <child link="right_pinky_MP"/>
+  <link name="right_little_MP"/>
+  <joint name="right_little_PIP" type="revolute">
+    <parent link="right_little_PP"/>
+    <child link="right_little_MP"/>
     <origin xyz="0.047 0 0" rpy="1.5708 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="0" upper="1.7453" effort="0.638" velocity="11.61831603"/>
   </joint>
-  <link name="right_pinky_DP"/>
-  <joint name="right_pinky_DIP" type="revolute">
-    <parent link="right_pinky_MP"/>
-    <child link="right_pinky_DP"/>
+  <link name="right_little_DP"/>
+  <joint name="right_little_DIP" type="revolute">
+    <parent link="right_little_MP"/>
+    <child link="right_little_DP"/>
     <origin xyz="0.0315 0 0" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
     <limit lower="0" upper="1.3963" effort="0.189369" velocity="14.66594768"/>
   </joint>
-  <link name="right_pinky_elastomer"/>
-  <joint name="right_pinky_elastomer_fix_joint" type="fixed">
-    <parent link="right_pinky_DP"/>
-    <child link="right_pinky_elastomer"/>
+  <link name="right_little_elastomer"/>
+  <joint name="right_little_elastomer_fix_joint" type="fixed">
+    <parent link="right_little_DP"/>
+    <child link="right_little_elastomer"/>
     <origin xyz="0 0 0" rpy="1.5708 -1.5708 0"/>
   </joint>
-  <link name="right_pinky_fingertip"/>
-  <joint name="right_pinky_fingertip_fix_joint" type="fixed">
-    <parent link="right_pinky_elastomer"/>
-    <child link="right_pinky_fingertip"/>
+  <link name="right_little_fingertip"/>
+  <joint name="right_little_fingertip_fix_joint" type="fixed">
+    <parent link="right_little_elastomer"/>
+    <child link="right_little_fingertip"/>
     <origin xyz="0 -0.026009 0" rpy="1.5708 1.5708 0"/>
   </joint>
 </robot>

@@ -1,7 +1,7 @@
 """SharpaIK: fingertip targets in the palm frame -> the 22 Sharpa Wave joint angles.
 
 Per frame: a box-constrained Gauss-Newton (one compiled CasADi step per iteration, its QP
-solved by daqp or qrqp, see `ik.gauss_newton`) warm-started from the previous solution;
+solved by daqp or qrqp, see `uvta.ik.gauss_newton`) warm-started from the previous solution;
 when it fails, the same problem goes to ipopt and the status says so. Built once per (hand
 model, config). One instance serves one thread: it keeps its buffers and its last solution.
 """
@@ -14,13 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from ik import gauss_newton
-from ik.config import RetargetConfig, load_config
-from ik.hand import HandModel, load_hand
-from ik.nlp import Nlp, build_nlp
-from ik.problem import Problem, build_problem, pack_params
-from ik.symbolic import fk_function
+import uvta.ik.gauss_newton as gauss_newton
+from uvta.ik.config import RetargetConfig, load_config
+from uvta.ik.hand import HandModel, load_hand
+from uvta.ik.nlp import Nlp, build_nlp
+from uvta.ik.problem import Problem, build_problem, pack_params
+from uvta.ik.symbolic import fk_function
 
 METHODS = ("gn", "ipopt", "sqpmethod")
 

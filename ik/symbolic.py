@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
-from ik.hand import HandModel
+from uvta.ik.hand import HandModel
 
 
 def rotation(axis: np.ndarray, angle: ca.SX) -> ca.SX:

@@ -23,11 +23,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
+from uvta.training.streams import EpisodeRejected, EpisodeStreams, read_streams
+from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
-from capture.archive import ArchiveError
-from training.frames import EpisodeFrames, FrameConfig, episode_frames
-from training.streams import EpisodeRejected, EpisodeStreams, read_streams
-from training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
+from uvta.archive.reader import ArchiveError
 
 FORMAT_VERSION = 1
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",
@@ -77,7 +77,7 @@ class CachedEpisode:
 def square_rgb(bgr: np.ndarray, size: int) -> np.ndarray:
     """A BGR camera image -> (3, size, size) uint8 RGB: its centre square, resized.
 
-    The one image transform of training and deployment (training.policy uses it too)."""
+    The one image transform of training and deployment (uvta.training.policy uses it too)."""
     h, w = bgr.shape[:2]
     side = min(h, w)
     y0, x0 = (h - side) // 2, (w - side) // 2
@@ -176,7 +176,7 @@ class EpisodeCache:
     def load(self, archive: Path) -> CachedEpisode:
         """The processed episode, processing the archive first when needed.
 
-        Raises capture.archive.ArchiveError (unreadable file) or EpisodeRejected (unusable);
+        Raises uvta.archive.reader.ArchiveError (unreadable file) or EpisodeRejected (unusable);
         the verdict is remembered with the content hash, so a rejected archive is not read
         again until it changes."""
         archive = Path(archive)

@@ -26,9 +26,8 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
-
-from training.config import RunConfig, load_config
-from training.normalizer import Normalizer
+from uvta.training.config import RunConfig, load_config
+from uvta.training.normalizer import Normalizer
 
 CHECKPOINTS, POLICY = "checkpoints", "policy"
 

@@ -10,14 +10,13 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
-
-from training.cache import EpisodeCache, default_cache_dir
-from training.checkpoint import CheckpointError
-from training.config import ConfigError, load_config
-from training.dataset import DatasetError, EpisodeSet, fit_normalizer, load_episodes
-from training.frames import FrameConfig
-from training.streams import HUMAN, ROBOT
-from training.train import ABLATIONS, TrainOptions, train
+from uvta.training.cache import EpisodeCache, default_cache_dir
+from uvta.training.checkpoint import CheckpointError
+from uvta.training.config import ConfigError, load_config
+from uvta.training.dataset import DatasetError, EpisodeSet, fit_normalizer, load_episodes
+from uvta.training.frames import FrameConfig
+from uvta.training.streams import HUMAN, ROBOT
+from uvta.training.train import ABLATIONS, TrainOptions, train
 
 
 def build_parser() -> argparse.ArgumentParser:

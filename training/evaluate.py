@@ -17,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
-from training.dataset import UVTADataset
-from training.frames import WRIST_DIM
-from training.model import UVTAPolicy
+from uvta.training.dataset import UVTADataset
+from uvta.training.frames import WRIST_DIM
+from uvta.training.model import UVTAPolicy
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
-
-from training.rotation import relative_targets
-from training.streams import HUMAN, EpisodeStreams, Stream
+from uvta.training.rotation import relative_targets
+from uvta.training.streams import HUMAN, EpisodeStreams, Stream
 
 ACTION_DIM, WRIST_DIM, TACTILE_DIM, JOINT_DIM = 31, 9, 20, 22
 

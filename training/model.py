@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-
-from training.config import ModelConfig
-from training.diffusion import NoiseSchedule
-from training.unet1d import ConditionalUnet1D
-from training.vision import VisionEncoder
+from uvta.training.config import ModelConfig
+from uvta.training.diffusion import NoiseSchedule
+from uvta.training.unet1d import ConditionalUnet1D
+from uvta.training.vision import VisionEncoder
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

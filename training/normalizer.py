@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from training.frames import WRIST_DIM
+from uvta.training.frames import WRIST_DIM
 
 FIELDS = ("action", "tactile", "proprio")
 _ROT6D = slice(3, WRIST_DIM)

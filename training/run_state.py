@@ -1,9 +1,9 @@
 """What a training run must save to resume exactly, and putting it back.
 
-A checkpoint (training.checkpoint) holds the training and EMA weights; this adds the rest of
+A checkpoint (uvta.training.checkpoint) holds the training and EMA weights; this adds the rest of
 the run's state: optimiser and learning-rate schedule, the EMA step, the RNG streams (the
 global one and the generator that draws diffusion noise and steps), epoch and step. Epochs
-are sampled from an epoch-seeded stream (training.sampler), so that is all a resumed run
+are sampled from an epoch-seeded stream (uvta.training.sampler), so that is all a resumed run
 needs to take the same next step as an uninterrupted one.
 """
 
@@ -14,8 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
-from training.checkpoint import (
+from uvta.training.checkpoint import (
     CHECKPOINTS,
     POLICY,
     CheckpointError,
@@ -23,10 +22,10 @@ from training.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from training.config import RunConfig
-from training.ema import EMA
-from training.model import UVTAPolicy
-from training.normalizer import Normalizer
+from uvta.training.config import RunConfig
+from uvta.training.ema import EMA
+from uvta.training.model import UVTAPolicy
+from uvta.training.normalizer import Normalizer
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """One episode's streams as time-stamped arrays, for either embodiment.
 
-Read through `capture.archive` (the one archive reader). Times are the estimated capture
+Read through `uvta.archive.reader` (the one archive reader). Times are the estimated capture
 times (publish time, epoch ns). Human episodes give the wrist from `/tf` (world -> wrist),
 the hand from the retargeted `/hand/sharpa/joints` and touch from the raw `/tactile/fsr`
 counts; robot episodes give the measured and commanded wrist and hand, and touch from VTPM
@@ -13,10 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from uvta.capture.retarget import SHARPA_JOINTS
+from uvta.training.vtpm import Vtpm
 
-from capture.archive import ArchiveError, Episode, open_episode
-from capture.retarget import SHARPA_JOINTS
-from capture.topics import (
+from uvta.archive.reader import ArchiveError, Episode, open_episode
+from uvta.archive.topics import (
     CAMERA_IMAGE,
     EXO,
     FSR,
@@ -29,8 +30,7 @@ from capture.topics import (
     WRIST,
     robot_deformation_topic,
 )
-from drivers.scene import FINGERS
-from training.vtpm import Vtpm
+from uvta.hand import FINGERS
 
 HUMAN, ROBOT = "human", "robot"
 
@@ -124,7 +124,7 @@ def _largest_gap_s(times: list[int], span: tuple[int, int]) -> float:
 
 def _retarget(exo_t: list[int], exo_angles: list[np.ndarray], rate_hz: float) -> Stream:
     """Sharpa joints from the raw exoskeleton angles (exo FK + IK), at about `rate_hz`."""
-    from ik import SharpaIK, load_exo
+    from uvta.ik import SharpaIK, load_exo
 
     exo, ik = load_exo(), SharpaIK()
     t = np.asarray(exo_t, np.int64)

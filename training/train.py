@@ -1,6 +1,6 @@
 """Co-training one UVTA policy on human and robot episodes (paper, Section IV-D).
 
-One run per task: human and robot episodes are processed once (training.cache), split (a
+One run per task: human and robot episodes are processed once (uvta.training.cache), split (a
 few robot episodes are held out to measure action error), normalised with per-embodiment
 statistics fitted on the training split, and sampled with equal mass per embodiment. AdamW
 with warm-up and cosine decay, EMA weights for evaluation and export, checkpoints every N
@@ -26,10 +26,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
-
-from training.cache import CachedEpisode, EpisodeCache
-from training.config import RunConfig
-from training.dataset import (
+from uvta.training.cache import CachedEpisode, EpisodeCache
+from uvta.training.config import RunConfig
+from uvta.training.dataset import (
     DatasetError,
     EpisodeSet,
     UVTADataset,
@@ -37,14 +36,14 @@ from training.dataset import (
     fit_normalizer,
     load_episodes,
 )
-from training.ema import EMA
-from training.evaluate import ActionError, heldout_action_error
-from training.frames import FrameConfig
-from training.model import UVTAPolicy
-from training.normalizer import Normalizer
-from training.run_state import RunState, resume_run, save_run
-from training.sampler import BalancedSampler
-from training.streams import HUMAN, ROBOT
+from uvta.training.ema import EMA
+from uvta.training.evaluate import ActionError, heldout_action_error
+from uvta.training.frames import FrameConfig
+from uvta.training.model import UVTAPolicy
+from uvta.training.normalizer import Normalizer
+from uvta.training.run_state import RunState, resume_run, save_run
+from uvta.training.sampler import BalancedSampler
+from uvta.training.streams import HUMAN, ROBOT
 
 #: Table 1's ablations: model switches, or which embodiments train.
 ABLATIONS: dict[str, dict[str, bool]] = {

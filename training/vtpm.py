@@ -20,12 +20,33 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from drivers.scene import FINGERS
-from drivers.wave_tactile import SensorMount, canonical_coordinates
+
+from uvta.hand import FINGERS
 
 DEFAULT_CONFIG = Path(__file__).with_name("vtpm.toml")
 _ENCODINGS = {"mono8": np.uint8, "8UC1": np.uint8, "mono16": np.uint16, "16UC1": np.uint16,
               "32FC1": np.float32}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SensorMount:
+    """How one fingertip's map sits in its canonical frame."""
+
+    centre: tuple[float, float]  # dome centre (column, row), pixels
+    radii: tuple[float, float]  # dome half-width across (u) and half-length along (v), pixels
+    rotation_deg: float  # angle from the image's column axis to canonical u
+    mirrored: bool  # u flipped (a left-mounted sensor board)
+
+
+def canonical_coordinates(mount: SensorMount, height: int, width: int) -> np.ndarray:
+    """(height, width, 2) canonical (u, v) of every pixel of a map with this mount."""
+    rows, cols = np.mgrid[0:height, 0:width].astype(float)
+    dx, dy = cols - mount.centre[0], mount.centre[1] - rows  # dy up the image
+    a = np.deg2rad(mount.rotation_deg)
+    along_u = np.cos(a) * dx + np.sin(a) * dy
+    along_v = -np.sin(a) * dx + np.cos(a) * dy
+    u, v = along_u / mount.radii[0], along_v / mount.radii[1]
+    return np.stack([-u if mount.mirrored else u, v], axis=-1)
 
 
 class VtpmConfigError(ValueError):

@@ -4,10 +4,9 @@ import json
 from pathlib import Path
 
 import pytest
-
-from calibration.sim import SimConfig, SimViews, simulate_views, write_images
-from calibration.sim_episode import SimEpisodeConfig, SimEpisodeTruth, sim_episode
-from drivers.scene import WRIST_T_CAMERA
+from uvta.sim.calibration_episode import SimEpisodeConfig, SimEpisodeTruth, sim_episode
+from uvta.sim.calibration_views import SimConfig, SimViews, simulate_views, write_images
+from uvta.sim.scene import WRIST_T_CAMERA
 
 
 @pytest.fixture(scope="session")

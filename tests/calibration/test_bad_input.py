@@ -6,10 +6,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from calibration.cli import main
-from calibration.sim_episode import SimEpisodeConfig, sim_episode
-from drivers.fisheye_render import FisheyeIntrinsics
+from uvta.calibration.cli import main
+from uvta.sim.calibration_episode import SimEpisodeConfig, sim_episode
+from uvta.sim.fisheye_render import FisheyeIntrinsics
 
 
 def one_line_error(capsys: pytest.CaptureFixture, args: list[str], rig: Path) -> str:
@@ -87,7 +86,7 @@ def test_extrinsics_before_intrinsics(
 
 
 @pytest.mark.parametrize(
-    "content, words", [(None, "no such file"), (b"not mcap", "not a readable MCAP")]
+    "content, words", [(None, "no such episode file"), (b"not mcap", "not an MCAP file")]
 )
 def test_missing_or_broken_episode(
     tmp_path: Path, capsys: pytest.CaptureFixture, content: bytes | None, words: str

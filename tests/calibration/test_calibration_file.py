@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER
 
-from calibration.store import CalibrationError, RigCalibration, load_document, update_section
-from drivers.scene import WRIST_T_CAMERA, WRIST_T_TRACKER
+from uvta.rig_calibration import CalibrationError, RigCalibration, load_document, update_section
 
 TRANSFORMS = {"wrist_T_tracker": WRIST_T_TRACKER, "wrist_T_camera": WRIST_T_CAMERA}
 
@@ -60,7 +60,7 @@ def test_other_format_version_is_refused(tmp_path: Path) -> None:
 
 
 def test_rig_calibration_flag_goes_before_or_after_the_command() -> None:
-    from calibration.cli import DEFAULT_FILE, build_parser
+    from uvta.calibration.cli import DEFAULT_FILE, build_parser
 
     p = build_parser()
     assert p.parse_args(["fsr", "--episode", "e.mcap"]).rig_calibration == DEFAULT_FILE

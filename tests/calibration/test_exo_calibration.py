@@ -4,19 +4,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from uvta.calibration.cli import main
+from uvta.calibration.devices import exo_guide
+from uvta.calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
+from uvta.calibration.guide import DeviceSource
+from uvta.drivers.exo import ExoConfig, ExoDriver
+from uvta.drivers.exo_codec import ExoCalibration
+from uvta.sim.exo_emulator import EmulatorConfig, EncoderNodes
 
-from calibration.cli import main
-from calibration.devices import exo_guide
-from calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
-from calibration.guide import DeviceSource
-from calibration.store import CalibrationError, load_document, update_section
-from capture.episode import EpisodeWriter
-from capture.schema import ExoSample, set_time
-from capture.topics import EXO
-from drivers.exo import ExoConfig, ExoDriver
-from drivers.exo_codec import ExoCalibration
-from drivers.exo_emulator import EmulatorConfig, EncoderNodes
-from drivers.scene import JOINT_NAMES
+from uvta.archive.schema import ExoSample, set_time
+from uvta.archive.topics import EXO
+from uvta.archive.writer import EpisodeWriter
+from uvta.hand import JOINT_NAMES
+from uvta.rig_calibration import CalibrationError, load_document, update_section
 
 POSES = {p.name: p.angles for p in REFERENCE_POSES}
 
@@ -120,6 +120,7 @@ def write_exo_episode(path: Path, truth: ExoCalibration, windows: dict[str, floa
     """/exo/encoders at 100 Hz: each pose held for 2 s from its start, moving in between."""
     rng = np.random.default_rng(8)
     w = EpisodeWriter(path)
+    w.add_metadata("uvta.session", {"task": "calibration", "embodiment": "human"})
     t0 = 1_767_225_600_000_000_000
     for k in range(1000):
         t = k / 100

@@ -3,12 +3,11 @@
 import cv2
 import numpy as np
 import pytest
-
-from calibration import fisheye
-from calibration.charuco import BoardSpec
-from calibration.intrinsics import IntrinsicsConfig, calibrate
-from calibration.sim import exact_detections, sample_poses
-from drivers.fisheye_render import FisheyeIntrinsics
+from uvta.calibration import fisheye
+from uvta.calibration.charuco import BoardSpec
+from uvta.calibration.intrinsics import IntrinsicsConfig, calibrate
+from uvta.sim.calibration_views import exact_detections, sample_poses
+from uvta.sim.fisheye_render import FisheyeIntrinsics
 
 LENS = FisheyeIntrinsics.default()
 

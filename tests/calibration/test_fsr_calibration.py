@@ -4,13 +4,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from uvta.calibration.cli import main
+from uvta.calibration.fsr import CHANNEL_NAMES, GRAVITY, LoadStep, check_fsr
 
-from calibration.cli import main
-from calibration.fsr import CHANNEL_NAMES, GRAVITY, LoadStep, check_fsr
-from calibration.store import load_document
-from capture.episode import EpisodeWriter
-from capture.schema import FsrSample, set_time
-from capture.topics import FSR
+from uvta.archive.schema import FsrSample, set_time
+from uvta.archive.topics import FSR
+from uvta.archive.writer import EpisodeWriter
+from uvta.rig_calibration import load_document
 
 LOAD_N = 0.2 * GRAVITY  # a 200 g weight
 DEAD, SATURATED, NOISY = 6, 13, 17  # index/proximal-radial, ring/distal-ulnar, little/distal-ulnar
@@ -76,6 +76,7 @@ def write_fsr_episode(path: Path, windows: dict[str, float]) -> None:
     rng = np.random.default_rng(5)
     fingers = ["thumb", "index", "middle", "ring", "little"]
     w = EpisodeWriter(path)
+    w.add_metadata("uvta.session", {"task": "calibration", "embodiment": "human"})
     t0 = 1_767_225_600_000_000_000
     for k in range(2400):
         t = k / 200

@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from capture.clock import CaptureClock, ClockConfig, supporting_line
+from uvta.capture.clock import CaptureClock, ClockConfig, supporting_line
 
 
 def simulate(

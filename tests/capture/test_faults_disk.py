@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from capture.archive import open_episode
-from capture.episode import is_finished
-from capture.topics import FSR
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import FSR
+from uvta.archive.writer import is_finished
 
 LIMIT = 3_000_000  # bytes any one file of the recording process may reach
 
@@ -26,7 +26,7 @@ _RUN = """
 import resource, signal, sys
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG from write(), not a killed process
 resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
-from capture.cli import main
+from uvta.capture.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 

@@ -37,12 +37,17 @@ from typing import Any
 import numpy as np
 import pytest
 from test_recording import unwrap, wait_for
+from uvta.capture.faults import FaultWindow
+from uvta.capture.recorder import EpisodeSummary
+from uvta.drivers.base import Sample
+from uvta.drivers.camera import jpeg_problem
+from uvta.drivers.tracker_replay import read_pose_file
+from uvta.sim.camera_emulator import write_mjpg_video
+from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED
+from uvta.sim.rig import SimOptions, open_sim
 
-from capture.archive import open_episode
-from capture.faults import FaultWindow
-from capture.recorder import EpisodeSummary
-from capture.setup import SimOptions, open_sim
-from capture.topics import (
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import (
     CAMERA_IMAGE,
     DIAGNOSTICS,
     EXO,
@@ -50,11 +55,6 @@ from capture.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
-from drivers.base import Sample
-from drivers.camera import jpeg_problem
-from drivers.camera_emulator import write_mjpg_video
-from drivers.fsr_emulator import DELIVERED, UNPLUGGED
-from drivers.tracker_emulator import read_pose_file
 
 MS, S = 1_000_000, 1_000_000_000
 EPISODE_S = 16.0
@@ -431,10 +431,10 @@ def test_a_loaded_host_keeps_every_stream_recording(faulted: Faulted) -> None:
 def test_can_error_frames_and_a_doubled_pdo_are_noted_and_lose_nothing(tmp_path: Path) -> None:
     """The exoskeleton alone on a python-can `virtual` bus: three bus error frames and one PDO
     sent twice while an episode records."""
-    from capture.recorder import Recorder
-    from capture.topics import MessageBuilder
-    from drivers.exo import ExoConfig, ExoDriver
-    from drivers.exo_emulator import EncoderNodes
+    from uvta.capture.messages import MessageBuilder
+    from uvta.capture.recorder import Recorder
+    from uvta.drivers.exo import ExoConfig, ExoDriver
+    from uvta.sim.exo_emulator import EncoderNodes
 
     channel = f"faults-{id(tmp_path)}"
     nodes = EncoderNodes.on_virtual(channel).start()

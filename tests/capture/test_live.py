@@ -16,12 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-
-from calibration.store import simulated_calibration
-from capture.archive import open_episode
-from capture.live import LiveConfig, LiveView, builder_for, open_live
-from capture.recorder import Recorder
-from capture.rerun_log import (
+from uvta.capture.live import LiveConfig, LiveView, builder_for, open_live
+from uvta.capture.recorder import Recorder
+from uvta.capture.rerun_log import (
     EXO_HAND,
     HEATMAP,
     IMAGE,
@@ -31,11 +28,14 @@ from capture.rerun_log import (
     Rates,
     blueprint,
 )
-from capture.topics import DIAGNOSTICS
-from capture.viewer import ViewerError, ViewerServer, new_recording, rerun_binary
-from drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
-from drivers.camera_emulator import RenderedSource
-from drivers.scene import Scene, matrix_pose
+from uvta.capture.viewer import ViewerError, ViewerServer, new_recording, rerun_binary
+from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
+from uvta.sim.camera_emulator import RenderedSource
+from uvta.sim.rig import simulated_calibration
+from uvta.sim.scene import Scene, matrix_pose
+
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import DIAGNOSTICS
 
 T0 = 1_800_000_000_000_000_000
 SECONDS = 2.0
@@ -270,7 +270,7 @@ def test_a_wrong_viewer_url_is_one_line() -> None:
 
 def test_uvta_capture_live_serves_while_recording(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    cmd = [sys.executable, "-m", "capture.cli", "--task", "pour", "--sim", "--live"]
+    cmd = [sys.executable, "-m", "uvta.capture.cli", "--task", "pour", "--sim", "--live"]
     cmd += ["--episodes", "1", "--duration", "2", "--warmup", "0.5", "--out", str(tmp_path)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen: dict[str, object] = {}

@@ -4,15 +4,16 @@ import time
 
 import numpy as np
 import pytest
+from uvta.capture.retarget import FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter, messages
+from uvta.drivers.base import ExoReading, Sample
+from uvta.sim.scene import Scene
 
-from capture.retarget import FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter, messages
-from drivers.base import ExoReading, Sample
-from drivers.scene import JOINT_LOWER, JOINT_UPPER, Scene
+from uvta.hand import JOINT_LOWER, JOINT_UPPER
 
 
 @pytest.fixture(scope="module")
 def ik_and_exo():
-    from ik import SharpaIK, load_exo
+    from uvta.ik import SharpaIK, load_exo
 
     return SharpaIK(), load_exo()
 

@@ -26,31 +26,32 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+import uvta.capture.recorder as recorder_module
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
+from uvta.capture.messages import MessageBuilder
+from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.drivers.base import Device, FsrReading, Health, Sample, SampleSink
+from uvta.drivers.camera import jpeg_problem
+from uvta.drivers.exo_codec import ExoCalibration
+from uvta.drivers.tracker_replay import read_pose_file
+from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED, read_log
+from uvta.sim.rig import SimOptions, open_sim
+from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, SceneConfig
 
-import capture.recorder as recorder_module
-from calibration.store import RigCalibration
-from capture.episode import find_unfinished, is_finished, repair_episode
-from capture.recorder import EpisodeSummary, Recorder
-from capture.setup import SimOptions, open_sim
-from capture.topics import (
+from uvta.archive.layout import find_unfinished
+from uvta.archive.topics import (
     CAMERA_IMAGE,
     DIAGNOSTICS,
     EXO,
     FSR,
     TF,
-    MessageBuilder,
     tracker_pose_topic,
     tracker_raw_topic,
 )
-from drivers.base import Device, FsrReading, Health, Sample, SampleSink
-from drivers.camera import jpeg_problem
-from drivers.exo_codec import ExoCalibration
-from drivers.fsr_emulator import DELIVERED, UNPLUGGED, read_log
-from drivers.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, SceneConfig
-from drivers.tracker_emulator import read_pose_file
+from uvta.archive.writer import is_finished, repair_episode
+from uvta.rig_calibration import RigCalibration
 
 EPISODE_S = 3.0
 # The board's 100 ppm skew only shows in arrival times once its sample phase has slipped by
@@ -607,7 +608,7 @@ class Run:
 def launch(out: Path, tmp: Path) -> Run:
     """Start `uvta-capture --sim` recording one 30 s episode (`Run.wait` for it to record)."""
     tmp.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "capture.cli", "--task", "liquid_transfer", "--sim"]
+    cmd = [sys.executable, "-m", "uvta.capture.cli", "--task", "liquid_transfer", "--sim"]
     cmd += ["--episodes", "1", "--duration", "30", "--warmup", "0.5", "--out", str(out)]
     proc = subprocess.Popen(
         cmd,

@@ -5,8 +5,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from capture.rig import ExoSection, RigFileError, load_rig, parse_rig
+from uvta.capture.rig import ExoSection, RigFileError, load_rig, parse_rig
 
 EXAMPLE = """\
 [fsr]      # port = any pyserial URL or path; rate_hz

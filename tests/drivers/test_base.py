@@ -4,8 +4,7 @@ import threading
 import time
 
 import pytest
-
-from drivers.base import CounterUnwrapper, Device, DeviceError, Sample, thread_cpu_seconds
+from uvta.drivers.base import CounterUnwrapper, Device, DeviceError, Sample, thread_cpu_seconds
 
 
 def test_unwrapper_counts_through_u16_wrap() -> None:

@@ -13,12 +13,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from drivers.base import DeviceError, Sample
-from drivers.camera import CameraConfig, FisheyeCamera, V4L2Source, jpeg_problem, mode_error
-from drivers.camera_emulator import RenderedSource, VideoFileSource, write_mjpg_video
-from drivers.fisheye_render import GLOVE_BGR
-from drivers.scene import Scene, SceneConfig
+from uvta.drivers.base import DeviceError, Sample
+from uvta.drivers.camera import CameraConfig, FisheyeCamera, V4L2Source, jpeg_problem, mode_error
+from uvta.drivers.video_file import VideoFileSource
+from uvta.sim.camera_emulator import RenderedSource, write_mjpg_video
+from uvta.sim.fisheye_render import GLOVE_BGR
+from uvta.sim.scene import Scene, SceneConfig
 
 SMALL = {"width": 320, "height": 240}  # driver tests: cheap frames, same code paths
 

@@ -13,11 +13,10 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from drivers.base import DeviceError, Sample
-from drivers.exo import ExoConfig, ExoDriver
-from drivers.exo_assembly import Assembler
-from drivers.exo_codec import (
+from uvta.drivers.base import DeviceError, Sample
+from uvta.drivers.exo import ExoConfig, ExoDriver
+from uvta.drivers.exo_assembly import Assembler
+from uvta.drivers.exo_codec import (
     N_JOINTS,
     ExoCalibration,
     decode_heartbeat,
@@ -28,9 +27,11 @@ from drivers.exo_codec import (
     unpack_counts,
     unpack_pdo,
 )
-from drivers.exo_emulator import EmulatorConfig, EmulatorLog, EncoderNodes
-from drivers.scene import JOINT_NAMES, Scene, SceneConfig
-from drivers.slcan_emulator import SlcanEmulator
+from uvta.sim.exo_emulator import EmulatorConfig, EmulatorLog, EncoderNodes
+from uvta.sim.scene import Scene, SceneConfig
+from uvta.sim.slcan_emulator import SlcanEmulator
+
+from uvta.hand import JOINT_NAMES
 
 RATE = 500.0
 COUNT = 2 * math.pi / 16384

@@ -13,10 +13,9 @@ import pytest
 from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.base import DeviceError
-from drivers.fsr import FsrConfig, FsrDriver
-from drivers.fsr_codec import (
+from uvta.drivers.base import DeviceError
+from uvta.drivers.fsr import FsrConfig, FsrDriver
+from uvta.drivers.fsr_codec import (
     OP_PING,
     OP_SET_RATE,
     OP_START,
@@ -33,7 +32,7 @@ from drivers.fsr_codec import (
     encode_sample,
     seq_wraps,
 )
-from drivers.fsr_emulator import (
+from uvta.sim.fsr_emulator import (
     DELIVERED,
     DROPPED,
     FIFO_FULL,

@@ -20,14 +20,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from capture.rig import RigFileError, parse_rig
-from drivers.base import Sample
-from drivers.exo import ExoConfig, ExoDriver
-from drivers.exo_assembly import Assembler
-from drivers.exo_codec import ExoCalibration, pack_pdo, unpack_pdo
-from drivers.fsr import FsrConfig, FsrDriver
-from drivers.fsr_codec import encode_sample
+from uvta.capture.rig import RigFileError, parse_rig
+from uvta.drivers.base import Sample
+from uvta.drivers.exo import ExoConfig, ExoDriver
+from uvta.drivers.exo_assembly import Assembler
+from uvta.drivers.exo_codec import ExoCalibration, pack_pdo, unpack_pdo
+from uvta.drivers.fsr import FsrConfig, FsrDriver
+from uvta.drivers.fsr_codec import encode_sample
 
 
 def wait_for(cond, timeout_s: float = 10.0) -> bool:

@@ -14,18 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-
-from drivers.base import DeviceError, Sample
-from drivers.scene import WRIST_T_TRACKER, Scene, pose_matrix
-from drivers.survive_child import ChildTrackerSource, SurviveTrackerSource
-from drivers.tracker import TrackerConfig, open_tracker_source
-from drivers.tracker_emulator import (
+from uvta.drivers.base import DeviceError, Sample
+from uvta.drivers.survive_child import ChildTrackerSource, SurviveTrackerSource
+from uvta.drivers.tracker import TrackerConfig, open_tracker_source
+from uvta.drivers.tracker_replay import PoseFileWriter, ReplayTrackerSource, read_pose_file
+from uvta.sim.scene import WRIST_T_TRACKER, Scene, pose_matrix
+from uvta.sim.tracker_emulator import (
     DEFAULT_SERIALS,
-    PoseFileWriter,
-    ReplayTrackerSource,
     SyntheticChildTrackerSource,
     SyntheticTrackerSource,
-    read_pose_file,
 )
 
 REF, WRIST = DEFAULT_SERIALS["reference"], DEFAULT_SERIALS["wrist"]
@@ -50,7 +47,7 @@ def by_stream(samples: list[Sample]) -> dict[str, list[Sample]]:
 
 
 def config(timeout_s: float = 0.25, **kw) -> TrackerConfig:
-    return TrackerConfig(dict(ROLES), backend="synthetic", tracking_loss_timeout_s=timeout_s, **kw)
+    return TrackerConfig(dict(ROLES), backend="emulated", tracking_loss_timeout_s=timeout_s, **kw)
 
 
 @pytest.mark.parametrize(
@@ -285,7 +282,7 @@ def test_replay_round_trip(tmp_path: Path):
     assert np.array_equal(rec.quaternion, [p.quaternion for p in src.sent])
 
     got: list[Sample] = []
-    replay = ReplayTrackerSource(path, config())
+    replay = ReplayTrackerSource(config(), path)
     t0 = time.monotonic()
     replay.start(got.append)
     assert replay.done.wait(10.0)
@@ -303,7 +300,7 @@ def test_replay_round_trip(tmp_path: Path):
 
 def test_replay_bad_files_are_one_line_errors(tmp_path: Path):
     with pytest.raises(DeviceError, match="cannot read the pose file"):
-        ReplayTrackerSource(tmp_path / "absent.csv", config())
+        ReplayTrackerSource(config(), tmp_path / "absent.csv")
     bad = tmp_path / "bad.csv"
     bad.write_text("t_ns,serial,px,py,pz,qx,qy,qz,qw,tracking\n1,A,0,0,0,0,0,0,1,1\n2,A,x,0,0\n")
     with pytest.raises(DeviceError, match="line 3") as err:
@@ -312,7 +309,8 @@ def test_replay_bad_files_are_one_line_errors(tmp_path: Path):
 
 
 def test_factory_picks_backend(tmp_path: Path):
-    assert isinstance(open_tracker_source(config()), SyntheticTrackerSource)
+    with pytest.raises(DeviceError, match="emulated"):  # emulators are built by uvta.sim
+        open_tracker_source(config())
     assert isinstance(open_tracker_source(TrackerConfig(dict(ROLES))), SurviveTrackerSource)
     with pytest.raises(DeviceError, match="replay_path"):
         open_tracker_source(TrackerConfig(dict(ROLES), backend="replay"))

@@ -3,8 +3,7 @@
 from pathlib import Path
 
 import pytest
-
-from ik import SharpaIK
+from uvta.ik import SharpaIK
 
 # The vendor description beside the repository (read-only reference for cross-checks).
 _REFERENCE_URDF = (

@@ -9,9 +9,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 
-from capture.archive import find_episodes
-from capture.robot_sim import RobotSimOptions, session_metadata, write_robot_episode
+from uvta.archive.layout import find_episodes
 
 
 def write_robot(path: Path, seed: int, duration_s: float = 4.0) -> Path:
@@ -36,7 +36,7 @@ def robot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def human_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One human episode of 7 s recorded from the simulated rig by the capture command."""
     root = tmp_path_factory.mktemp("human")
-    cmd = [sys.executable, "-m", "capture.cli", "--task", "liquid_transfer", "--sim",
+    cmd = [sys.executable, "-m", "uvta.capture.cli", "--task", "liquid_transfer", "--sim",
            "--episodes", "1", "--duration", "7", "--warmup", "2", "--out", str(root)]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

@@ -7,8 +7,7 @@ import math
 
 import pytest
 import torch
-
-from training.diffusion import NoiseSchedule, ddim_timesteps, make_betas
+from uvta.training.diffusion import NoiseSchedule, ddim_timesteps, make_betas
 
 
 def test_cosine_schedule() -> None:

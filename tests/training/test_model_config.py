@@ -11,8 +11,7 @@ except ImportError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 import pytest
-
-from training.config import (
+from uvta.training.config import (
     ConfigError,
     ModelConfig,
     RunConfig,
@@ -119,5 +118,5 @@ def test_run_config_dict() -> None:
 
 def test_packaged_in_pyproject() -> None:
     doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    data = doc["tool"]["setuptools"]["package-data"]["training"]
+    data = doc["tool"]["setuptools"]["package-data"]["uvta.training"]
     assert "configs/*.toml" in data and "*.toml" in data  # configs and the VTPM layout

@@ -11,23 +11,17 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
+from uvta.sim.controller import SimulatedController
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
+from uvta.training.cache import EpisodeCache, square_rgb
+from uvta.training.checkpoint import save_checkpoint
+from uvta.training.config import RunConfig, load_config
+from uvta.training.dataset import UVTADataset, fit_normalizer, load_episodes
+from uvta.training.model import UVTAPolicy
+from uvta.training.normalizer import Normalizer, Range
+from uvta.training.policy import Observation, PolicyError, PolicyRunner, RunnerOptions, run_rollout
 
-from capture.robot_sim import RobotSimOptions, session_metadata, write_robot_episode
-from drivers.scene import JOINT_LOWER, JOINT_UPPER
-from training.cache import EpisodeCache, square_rgb
-from training.checkpoint import save_checkpoint
-from training.config import RunConfig, load_config
-from training.dataset import UVTADataset, fit_normalizer, load_episodes
-from training.model import UVTAPolicy
-from training.normalizer import Normalizer, Range
-from training.policy import (
-    Observation,
-    PolicyError,
-    PolicyRunner,
-    RunnerOptions,
-    SimulatedController,
-    run_rollout,
-)
+from uvta.hand import JOINT_LOWER, JOINT_UPPER
 
 TINY = load_config("tiny")
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
-
-from training.rotation import anchor_targets, matrix_to_rot6d, relative_targets, rot6d_to_matrix
+from uvta.training.rotation import (
+    anchor_targets,
+    matrix_to_rot6d,
+    relative_targets,
+    rot6d_to_matrix,
+)
 
 
 def _poses(n: int, seed: int) -> np.ndarray:

@@ -6,8 +6,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import pytest
-
-from tools.score import (
+from uvta.training.score import (
     MILESTONES,
     ScoreError,
     main,
@@ -112,4 +111,4 @@ def test_duplicate_rollout_and_header(tmp_path: Path) -> None:
 
 
 def test_console_script_declared() -> None:
-    assert 'uvta-score = "tools.score:main"' in (ROOT / "pyproject.toml").read_text()
+    assert 'uvta-score = "uvta.training.score:main"' in (ROOT / "pyproject.toml").read_text()

@@ -12,11 +12,10 @@ import pytest
 import torch
 from mcap.reader import make_reader
 from mcap.writer import Writer
-
-from training.cache import EpisodeCache
-from training.cli import inspect, main
-from training.dataset import DatasetError, UVTADataset, fit_normalizer, load_episodes
-from training.sampler import BalancedSampler
+from uvta.training.cache import EpisodeCache
+from uvta.training.cli import inspect, main
+from uvta.training.dataset import DatasetError, UVTADataset, fit_normalizer, load_episodes
+from uvta.training.sampler import BalancedSampler
 
 # Recording the simulated human episode and training take minutes on a busy 2-core machine.
 pytestmark = pytest.mark.timeout(900)

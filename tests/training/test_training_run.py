@@ -13,13 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from training.checkpoint import load_checkpoint
-from training.config import load_config
-from training.evaluate import heldout_action_error
-from training.model import UVTAPolicy
-from training.train import ABLATIONS, TrainOptions, prepare_data, train
-from training.unet1d import FiLMResBlock
+from uvta.training.checkpoint import load_checkpoint
+from uvta.training.config import load_config
+from uvta.training.evaluate import heldout_action_error
+from uvta.training.model import UVTAPolicy
+from uvta.training.train import ABLATIONS, TrainOptions, prepare_data, train
+from uvta.training.unet1d import FiLMResBlock
 
 # Recording the simulated human episode and training take minutes on a busy 2-core machine.
 pytestmark = pytest.mark.timeout(900)
@@ -104,7 +103,8 @@ def test_human_episode_count_for_the_scaling_study(archives: list[Path], tmp_pat
 
 def test_ddp_under_torchrun(archives: list[Path], tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-           "-m", "training.cli", "--archives", *map(str, archives), "--task", "liquid_transfer",
+           "-m", "uvta.training.cli", "--archives", *map(str, archives),
+           "--task", "liquid_transfer",
            "--out", str(tmp_path / "run"), "--config", "tiny", "--epochs", "1",
            "--cache", str(tmp_path / "cache"), "--holdout", "1"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import torch
-
-from training.unet1d import ConditionalUnet1D, StepEmbedding
+from uvta.training.unet1d import ConditionalUnet1D, StepEmbedding
 
 
 def _unet(widths: tuple[int, ...] = (32, 64, 128)) -> ConditionalUnet1D:

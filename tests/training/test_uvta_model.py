@@ -8,10 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 from torch import nn
-
-from training.config import ModelConfig, load_config
-from training.ema import EMA, ema_decay
-from training.model import UVTAPolicy, hold_last_valid, masked_mse
+from uvta.training.config import ModelConfig, load_config
+from uvta.training.ema import EMA, ema_decay
+from uvta.training.model import UVTAPolicy, hold_last_valid, masked_mse
 
 TINY = load_config("tiny").model
 

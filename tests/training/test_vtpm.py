@@ -6,10 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from uvta.sim.wave_tactile import MOUNTS, WaveTactileEmulator
+from uvta.training.vtpm import (
+    DEFAULT_CONFIG,
+    Vtpm,
+    VtpmConfig,
+    VtpmConfigError,
+    canonical_coordinates,
+)
 
-from drivers.scene import FINGERS
-from drivers.wave_tactile import MOUNTS, WaveTactileEmulator, canonical_coordinates
-from training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig, VtpmConfigError
+from uvta.hand import FINGERS
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@
 
     python -m tools.bench.ablations --archives DIR... [--seeds 3] [--epochs 6] [--config tiny]
 
-Every variant is trained with `uvta-train`'s own loop (training.train) on the same archives
+Every variant is trained with `uvta-train`'s own loop (uvta.training.train) on the same archives
 and the same held-out robot episodes, once per seed, and scored on those episodes by sampling
-action chunks with the EMA weights (training.evaluate). Prints mean +- std over seeds of the
+action chunks with the EMA weights (uvta.training.evaluate). Prints mean +- std over seeds of the
 normalised action error (all 31 dims), the wrist translation error (mm) and the joint error
 (rad), the action error again with the observations shuffled between held-out frames (a
 policy that uses its inputs gets worse; one that ignores them does not), and writes every
@@ -22,14 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a file: put the repository root first
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 import numpy as np
 import torch
-
-from training.config import load_config
-from training.train import ABLATIONS, TrainOptions, train
+from uvta.training.config import load_config
+from uvta.training.train import ABLATIONS, TrainOptions, train
 
 _ORDER = (
     "full",

@@ -18,20 +18,14 @@ import tempfile
 import time
 from pathlib import Path
 
-# Run as a script, this file's folder leads sys.path and its name would shadow the
-# `calibration` package: drop the folder so that the package is found.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-import numpy as np  # noqa: E402
-
-from calibration.charuco import BoardDetector, BoardSpec  # noqa: E402
-from calibration.extrinsics import difference  # noqa: E402
-from calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate  # noqa: E402
-from calibration.pipeline import run_extrinsics  # noqa: E402
-from calibration.sim import SimConfig, exact_detections, sample_poses, simulate_views  # noqa: E402
-from calibration.sim_episode import SimEpisodeConfig, sim_episode  # noqa: E402
-from drivers.fisheye_render import FisheyeIntrinsics  # noqa: E402
+import numpy as np
+from uvta.calibration.charuco import BoardDetector, BoardSpec
+from uvta.calibration.extrinsics import difference
+from uvta.calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate
+from uvta.calibration.pipeline import run_extrinsics
+from uvta.sim.calibration_episode import SimEpisodeConfig, sim_episode
+from uvta.sim.calibration_views import SimConfig, exact_detections, sample_poses, simulate_views
+from uvta.sim.fisheye_render import FisheyeIntrinsics
 
 LENS = FisheyeIntrinsics.default()
 

@@ -27,28 +27,22 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-# Run as a script, this file's folder leads sys.path and its name would shadow the `capture`
-# package: drop the folder so that the package is found.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+import numpy as np
+from uvta.capture.clock import ClockConfig
+from uvta.drivers.tracker_replay import read_pose_file
+from uvta.sim.camera_emulator import prerender_loop
+from uvta.sim.fsr_emulator import DELIVERED
+from uvta.sim.rig import SimOptions, open_sim
+from uvta.sim.scene import Scene, SceneConfig
 
-import numpy as np  # noqa: E402
-from mcap.reader import make_reader  # noqa: E402
-from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
-
-from capture.clock import ClockConfig  # noqa: E402
-from capture.setup import SimOptions, open_sim  # noqa: E402
-from capture.topics import (  # noqa: E402
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import (
     CAMERA_IMAGE,
     EXO,
     FSR,
     tracker_pose_topic,
     tracker_raw_topic,
 )
-from drivers.camera_emulator import RenderedSource, write_mjpg_video  # noqa: E402
-from drivers.fsr_emulator import DELIVERED  # noqa: E402
-from drivers.scene import Scene, SceneConfig  # noqa: E402
-from drivers.tracker_emulator import read_pose_file  # noqa: E402
 
 _NS = 1_000_000_000
 _WARMUP_S = ClockConfig().window_s
@@ -69,21 +63,11 @@ class Row:
         return self.expected - self.recorded
 
 
-def prerender_loop(path: Path, seconds: float, width: int, height: int, fps: int) -> int:
-    """Write `seconds` of the rendered scene as an MJPG .avi; returns the frame count."""
-    source = RenderedSource(Scene(SceneConfig()), width, height, fps)
-    n = max(1, round(seconds * fps))
-    write_mjpg_video(path, (source.render_jpeg(k / fps) for k in range(n)), fps)
-    return n
-
-
 def read_messages(path: Path) -> dict[str, list[tuple[int, int, object]]]:
-    """(log_time, publish_time, message) per topic, in file order."""
+    """(log_time, publish_time, message) per topic, in log-time order."""
     out: dict[str, list[tuple[int, int, object]]] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, ch, m, msg in reader.iter_decoded_messages(log_time_order=False):
-            out.setdefault(ch.topic, []).append((m.log_time, m.publish_time, msg))
+    for m in open_episode(path).messages():
+        out.setdefault(m.topic, []).append((m.log_time_ns, m.publish_time_ns, m.message))
     return out
 
 

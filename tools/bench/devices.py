@@ -21,15 +21,14 @@ from pathlib import Path
 import can
 import numpy as np
 import serial
-
-from drivers.base import Sample, thread_cpu_seconds
-from drivers.exo import ExoConfig, ExoDriver
-from drivers.exo_codec import sync_message
-from drivers.exo_emulator import EmulatorConfig
-from drivers.fsr import FsrConfig, FsrDriver
-from drivers.fsr_codec import FrameError, decode_frame
-from drivers.fsr_emulator import DELIVERED, FsrEmulator, FsrEmulatorConfig
-from drivers.slcan_emulator import SlcanEmulator
+from uvta.drivers.base import Sample, thread_cpu_seconds
+from uvta.drivers.exo import ExoConfig, ExoDriver
+from uvta.drivers.exo_codec import sync_message
+from uvta.drivers.fsr import FsrConfig, FsrDriver
+from uvta.drivers.fsr_codec import FrameError, decode_frame
+from uvta.sim.exo_emulator import EmulatorConfig
+from uvta.sim.fsr_emulator import DELIVERED, FsrEmulator, FsrEmulatorConfig
+from uvta.sim.slcan_emulator import SlcanEmulator
 
 
 class Counter:

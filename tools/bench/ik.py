@@ -15,18 +15,12 @@ Targets: p50 <= 0.25 ms, p99 <= 1 ms, >= 2000 frames/s per core offline.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
-if __package__ in (None, ""):  # run as a file: this folder would shadow the `ik` package
-    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent]
 
 import numpy as np
-
-from drivers.scene import Scene
-from ik import SharpaIK
-from ik.exo_fk import load_exo
+from uvta.ik import SharpaIK
+from uvta.ik.exo_fk import load_exo
+from uvta.sim.scene import Scene
 
 
 def target_sets(ik: SharpaIK, seconds: float, n_random: int) -> dict[str, tuple[np.ndarray, bool]]:

@@ -6,7 +6,7 @@ Both paths serve the same samples (normalised image, touch, action chunk, masks)
 co-training sampler. "raw MCAP" is what a loader without a cache does: it opens the archives,
 resamples them once at start-up, then decodes and resizes the JPEG of every sample it serves
 (the per-epoch video decoding of peers); "cache" reads the processed episodes
-(training.cache) through memory maps, a batch at a time. Start-up (reading the archives,
+(uvta.training.cache) through memory maps, a batch at a time. Start-up (reading the archives,
 processing into the cache) is timed apart from the steady rate. Without --archives, simulated
 robot episodes are written to a temporary folder first. Target: >= 2000 samples/s from the
 cache on 2 cores at 224x224.
@@ -20,23 +20,20 @@ import tempfile
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a file: put the repository root first
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
+from uvta.training.cache import EpisodeCache, square_rgb
+from uvta.training.dataset import EMBODIMENT_ID, UVTADataset, collate_batch, fit_normalizer
+from uvta.training.dataset import load_episodes as load_cached
+from uvta.training.frames import FrameConfig, episode_frames
+from uvta.training.normalizer import Normalizer
+from uvta.training.sampler import BalancedSampler
+from uvta.training.streams import read_streams
 
-from capture.archive import find_episodes
-from capture.robot_sim import RobotSimOptions, session_metadata, write_robot_episode
-from training.cache import EpisodeCache, square_rgb
-from training.dataset import EMBODIMENT_ID, UVTADataset, collate_batch, fit_normalizer
-from training.dataset import load_episodes as load_cached
-from training.frames import FrameConfig, episode_frames
-from training.normalizer import Normalizer
-from training.sampler import BalancedSampler
-from training.streams import read_streams
+from uvta.archive.layout import find_episodes
 
 
 class RawMcapDataset(Dataset):

@@ -32,18 +32,14 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-# Run as a script, this file's folder leads sys.path and its name would shadow the `capture`
-# package: drop the folder so that the package is found.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+import numpy as np
+from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.setup import RigSession
+from uvta.sim.camera_emulator import prerender_loop
+from uvta.sim.rig import SimOptions, open_sim
 
-import numpy as np  # noqa: E402
-
-from capture.archive import open_episode  # noqa: E402
-from capture.recorder import EpisodeSummary, Recorder  # noqa: E402
-from capture.setup import RigSession, SimOptions, open_sim  # noqa: E402
-from capture.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic  # noqa: E402
-from tools.bench.capture import prerender_loop  # noqa: E402
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic
 
 FSR_CODES = (  # what became of a frame, as the board's log says
     "fsr frame (delivered)", "fsr frame (corrupted)", "fsr frame (corrupted delimiter)",

@@ -6,33 +6,28 @@ For each config: training samples/s over `--steps` optimisation steps after `--w
 (AdamW + EMA update, bf16 autocast on CUDA as training does), inference ms per action chunk
 (16 DDIM steps, batch 1), and the data loader's share of step time: the time spent waiting
 for the next batch from the DataLoader over the whole step. Batches are real ones: a few
-simulated robot episodes (capture.robot_sim) are written to a temporary folder, processed by
-training.cache.EpisodeCache at the config's image size and served by UVTADataset through the
+simulated robot episodes (uvta.sim.robot_episodes) are written to a temporary folder, processed by
+uvta.training.cache.EpisodeCache at the config's image size and served by UVTADataset through the
 co-training sampler, as `uvta-train` reads them.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a file: put the repository root first
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 import torch
 from torch.utils.data import DataLoader
-
-from capture.robot_sim import RobotSimOptions, session_metadata, write_robot_episode
-from training.cache import EpisodeCache
-from training.config import RunConfig, load_config
-from training.dataset import UVTADataset, collate_batch, fit_normalizer, load_episodes
-from training.ema import EMA
-from training.model import UVTAPolicy
-from training.sampler import BalancedSampler
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
+from uvta.training.cache import EpisodeCache
+from uvta.training.config import RunConfig, load_config
+from uvta.training.dataset import UVTADataset, collate_batch, fit_normalizer, load_episodes
+from uvta.training.ema import EMA
+from uvta.training.model import UVTAPolicy
+from uvta.training.sampler import BalancedSampler
 
 
 @dataclass

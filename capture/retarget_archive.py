@@ -1,0 +1,115 @@
+"""`uvta-retarget`: recompute the derived hand channels of archived episodes.
+
+Every `/exo/encoders` sample is run through the exoskeleton FK and the Sharpa IK again (for
+example after a new exo model or calibration), and `/hand/fingertips` and
+`/hand/sharpa/joints` are replaced; every other message, the metadata and the attachments are
+copied unchanged. Episodes run in parallel processes; within one the IK warm-starts from frame
+to frame. Each file is rewritten next to itself and replaces the original only once complete
+and fsynced, so an interrupted run leaves every episode whole.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, Retargeted, messages
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import ArchiveError, open_episode
+from uvta.archive.schema import PosesInFrame, SharpaJoints
+from uvta.archive.topics import EXO
+from uvta.archive.writer import EpisodeWriter
+from uvta.version import software_version
+
+
+def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None = None) -> int:
+    """Rewrite one episode with freshly retargeted hand channels; returns frames solved."""
+    from uvta.ik import SharpaIK, load_exo
+
+    path = Path(path)
+    ep = open_episode(path)
+    exo, ik = load_exo(exo_model), SharpaIK(urdf=urdf)
+    tmp = path.with_name(path.name + ".retargeting")
+    tmp.unlink(missing_ok=True)
+    w = EpisodeWriter(tmp)
+    solved = 0
+    try:
+        for name, data in ep.metadata.items():
+            w.add_metadata(name, data)
+        w.add_metadata(
+            "uvta.retarget",
+            {
+                "software_version": software_version(),
+                "exo_model": exo_model or "default",
+                "urdf": urdf or "default",
+                "at_ns": str(time.time_ns()),
+            },
+        )
+        for a in ep.attachments():
+            w.add_attachment(a.name, a.data, a.media_type, a.log_time_ns)
+        w.channel(FINGERTIPS, PosesInFrame, DERIVED_METADATA)
+        w.channel(SHARPA_JOINTS, SharpaJoints, DERIVED_METADATA)
+        for m in ep.messages():
+            if m.topic in (FINGERTIPS, SHARPA_JOINTS):
+                continue  # the old derived values are replaced
+            w.write(m.topic, m.message, m.log_time_ns, m.publish_time_ns)
+            if m.topic == EXO:
+                poses = exo.fingertip_poses(list(m.message.angles))
+                q = ik.solve(poses[:, :3, 3])
+                r = Retargeted(m.publish_time_ns, m.message.seq, poses, q, ik.status)
+                for topic, msg in messages(r, ik.joint_names):
+                    w.write(topic, msg, m.log_time_ns, m.publish_time_ns)
+                solved += 1
+        w.close()
+    except BaseException:
+        w.abandon()
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return solved
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: retarget every episode named or found under the given folders."""
+    p = argparse.ArgumentParser(prog="uvta-retarget", description=__doc__.splitlines()[0])
+    p.add_argument("paths", nargs="+", type=Path, help="episode files or archive folders")
+    p.add_argument("--exo-model", help="exoskeleton description TOML (default: the built-in)")
+    p.add_argument("--urdf", help="hand URDF to retarget to (default: ik/sharpa_wave.urdf)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    args = p.parse_args(argv)
+    files: list[Path] = []
+    for path in args.paths:
+        if path.is_dir():
+            files.extend(find_episodes(path))
+        elif path.is_file():
+            files.append(path)
+        else:
+            print(f"uvta-retarget: {path}: no such file or folder", file=sys.stderr)
+            return 2
+    if not files:
+        print("uvta-retarget: no episodes found", file=sys.stderr)
+        return 2
+    t0, frames, failed = time.monotonic(), 0, 0
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        jobs = {pool.submit(retarget_episode, f, args.exo_model, args.urdf): f for f in files}
+        for done, fut in enumerate(as_completed(jobs), 1):
+            f = jobs[fut]
+            try:
+                n = fut.result()
+            except ArchiveError as e:
+                failed += 1
+                print(f"[{done}/{len(files)}] skipped: {e}", file=sys.stderr)
+                continue
+            frames += n
+            rate = frames / max(time.monotonic() - t0, 1e-9)
+            print(f"[{done}/{len(files)}] {f}: {n} frames ({rate:.0f} frames/s overall)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

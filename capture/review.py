@@ -1,0 +1,234 @@
+"""`uvta-review`: archived episodes in the Rerun viewer, as .rrd recordings, or as a table.
+
+Episodes are read through `uvta.archive.reader` and logged by the same `RerunLogger` as the live
+view, with the same blueprint, on the episode's capture-time timeline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import TextIO
+
+import rerun as rr
+from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint
+from uvta.capture.viewer import (
+    ViewerError,
+    ViewerServer,
+    connect_viewer,
+    has_display,
+    new_recording,
+    spawn_viewer,
+)
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import ArchiveError, Episode, open_episode
+
+
+class UsageError(Exception):
+    """A problem with the command line; printed as one line."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of uvta-review."""
+    p = argparse.ArgumentParser(
+        prog="uvta-review",
+        description="Open archived episodes in the Rerun viewer (same layout as the live "
+        "view, on the capture-time timeline), save them as .rrd recordings, or list an "
+        "archive folder.",
+    )
+    p.add_argument("episodes", nargs="*", type=Path, help="episode .mcap files")
+    p.add_argument(
+        "--summary", type=Path, metavar="DIR", help="print a table of the episodes under DIR"
+    )
+    out = p.add_mutually_exclusive_group()
+    out.add_argument(
+        "--save",
+        type=Path,
+        metavar="OUT",
+        help="write a .rrd recording instead of viewing (one episode: the file; several: a "
+        "folder, one <episode>.rrd each)",
+    )
+    out.add_argument(
+        "--web", action="store_true", help="serve a web viewer on 127.0.0.1 until Ctrl-C"
+    )
+    out.add_argument("--url", help="stream to a running viewer, e.g. rerun+http://HOST:9876/proxy")
+    return p
+
+
+def log_episode(ep: Episode, rec: rr.RecordingStream, rates: Rates = REVIEW_RATES) -> int:
+    """Log every message of `ep` to `rec` at its capture time; returns the messages read."""
+    logger = RerunLogger(rec, rates)
+    logger.log_static()
+    logger.log_episode_info(ep.metadata)
+    n = 0
+    for m in ep.messages():
+        logger.log(m.topic, m.message, m.publish_time_ns)
+        n += 1
+    logger.flush()
+    return n
+
+
+def _recording(ep: Episode) -> rr.RecordingStream:
+    s = ep.session
+    episode_id = s.get("episode_id") or ep.path.stem
+    return new_recording(episode_id, f"{s.get('task', '?')} {episode_id}")
+
+
+def _save(episodes: list[Episode], target: Path, out: TextIO) -> None:
+    if len(episodes) > 1:
+        target.mkdir(parents=True, exist_ok=True)
+        paths = [target / f"{ep.path.stem}.rrd" for ep in episodes]
+    else:
+        if target.is_dir():
+            raise UsageError(f"--save {target}: is a folder; name the .rrd file to write")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        paths = [target]
+    bp = blueprint(live=False)
+    for ep, path in zip(episodes, paths, strict=True):
+        rec = _recording(ep)
+        rec.save(path, default_blueprint=bp)
+        n = log_episode(ep, rec)
+        rec.flush()
+        rec.disconnect()
+        print(f"{path}: {n} messages of {ep.path}", file=out)
+
+
+def _stream(episodes: list[Episode], connect: Callable[[rr.RecordingStream], None]) -> None:
+    for ep in episodes:
+        rec = _recording(ep)
+        connect(rec)
+        log_episode(ep, rec)
+        rec.flush()
+
+
+def _until_interrupted() -> Callable[[], None]:
+    """A wait for Ctrl-C or SIGTERM, armed now (before anyone is told to send one)."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def wait() -> None:
+        with contextlib.suppress(KeyboardInterrupt):
+            stop.wait()
+
+    return wait
+
+
+def _view(args: argparse.Namespace, episodes: list[Episode], out: TextIO) -> None:
+    bp = blueprint(live=False)
+    if args.url:
+        _stream(episodes, lambda rec: connect_viewer(rec, args.url, bp))
+        print(f"sent {len(episodes)} episode(s) to {args.url}", file=out)
+    elif args.web:
+        server = ViewerServer()
+        try:
+            _stream(episodes, lambda rec: connect_viewer(rec, server.grpc_url, bp))
+            wait = _until_interrupted()
+            print(f"open {server.web_url}  (Ctrl-C to stop serving)", file=out, flush=True)
+            wait()
+        finally:
+            server.close()
+    elif has_display():
+        first = [True]
+
+        def connect(rec: rr.RecordingStream) -> None:
+            if first[0]:
+                spawn_viewer(rec, bp)  # one viewer; the other episodes join it
+                first[0] = False
+            else:
+                connect_viewer(rec, "rerun+http://127.0.0.1:9876/proxy", bp)
+
+        _stream(episodes, connect)
+    else:
+        raise UsageError("no display to open a viewer on: use --web (a browser) or --save FILE.rrd")
+
+
+# -- the summary table ----------------------------------------------------------------------------
+def _rates(ep: Episode) -> tuple[float, dict[str, float]]:
+    s = ep.summary
+    if s.get("duration_s"):
+        duration = float(s["duration_s"])
+        counts = {k[8:]: int(v) for k, v in s.items() if k.startswith("samples.")}
+    else:  # a repaired episode has no summary record: count the topics instead
+        start, end = ep.time_range()
+        duration = (end - start) / 1e9
+        counts = {t: i.count for t, i in ep.topics().items() if t != "/diagnostics"}
+    return duration, {k: n / duration if duration > 0 else 0.0 for k, n in sorted(counts.items())}
+
+
+def summary_rows(root: Path) -> list[list[str]]:
+    """One row per episode under `root`: the columns of `uvta-review --summary`."""
+    rows = []
+    for path in find_episodes(root):
+        size = f"{path.stat().st_size / 1e6:.1f} MB"
+        try:
+            ep = open_episode(path)
+        except ArchiveError as e:
+            rows.append([path.stem, "-", "-", "-", "-", "-", "UNREADABLE", "-", size, str(e)])
+            continue
+        s, cal = ep.session, ep.calibration
+        duration, rates = _rates(ep)
+        streams = ", ".join(f"{k} {v:.0f}" for k, v in rates.items())
+        drops = {k[6:]: int(v) for k, v in ep.summary.items() if k.startswith("drops.")}
+        lost = ", ".join(f"{k} {n}" for k, n in sorted(drops.items()) if n) or "0"
+        if not ep.summary:
+            flag = "repaired" if "uvta.repair" in ep.metadata else "?"
+        else:
+            flag = "DEGRADED" if ep.summary.get("degraded") == "true" else "ok"
+        cal_id = cal.get("calibration_id") or s.get("calibration_id") or "uncalibrated"
+        date = s.get("start_time", "")[:16].replace("T", " ")
+        row = [path.stem, s.get("task", "?"), date, f"{duration:.1f} s", streams, lost, flag]
+        rows.append([*row, cal_id, size, ep.summary.get("problems", "")])
+    return rows
+
+
+_HEADER = ["episode", "task", "date", "duration", "streams (Hz)", "drops", "flag", "calibration"]
+
+
+def print_summary(root: Path, out: TextIO) -> int:
+    """Print the table; returns how many episodes it lists."""
+    rows = summary_rows(root)
+    header = [*_HEADER, "size"]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for r in [header, *rows]:
+        out.write("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)).rstrip() + "\n")
+        if len(r) > len(header) and r[len(header)]:
+            out.write(f"    ! {r[len(header)]}\n")  # the problems, or why it cannot be read
+    out.write(f"{len(rows)} episode(s) under {root}\n")
+    return len(rows)
+
+
+def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+    """Do what the arguments say; returns the exit code."""
+    if args.summary is not None:
+        if not args.summary.is_dir():
+            raise UsageError(f"--summary {args.summary}: no such folder")
+        print_summary(args.summary, out)
+        return 0
+    if not args.episodes:
+        raise UsageError("name episode files (FILE.mcap ...) or --summary DIR")
+    episodes = [open_episode(p) for p in args.episodes]
+    if args.save is not None:
+        _save(episodes, args.save, out)
+    else:
+        _view(args, episodes, out)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of uvta-review."""
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (UsageError, ArchiveError, ViewerError) as e:
+        print(f"uvta-review: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""`uvta-capture --sim --robot`: simulated robot teleoperation episodes in the robot contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from uvta.capture.cli import main
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import (
+    CAMERA_IMAGE,
+    ROBOT_EE_COMMAND,
+    ROBOT_EE_POSE,
+    ROBOT_HAND_COMMAND,
+    ROBOT_HAND_STATE,
+    robot_deformation_topic,
+)
+from uvta.hand import FINGERS
+
+
+def test_robot_episodes_hold_every_contract_topic_at_its_rate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["--task", "liquid_transfer", "--sim", "--robot", "--episodes", "2",
+                 "--duration", "1.5", "--out", str(tmp_path)])  # fmt: skip
+    assert code == 0
+    files = find_episodes(tmp_path)
+    assert len(files) == 2 and all("liquid_transfer" in str(f) for f in files)
+    ep = open_episode(files[0])
+    assert ep.session["embodiment"] == "robot" and ep.session["task"] == "liquid_transfer"
+    counts = {t: i.count for t, i in ep.topics().items()}
+    assert counts[CAMERA_IMAGE] == 45
+    for topic in (ROBOT_EE_POSE, ROBOT_EE_COMMAND, ROBOT_HAND_STATE, ROBOT_HAND_COMMAND):
+        assert counts[topic] == 150
+    for f in FINGERS:
+        assert counts[robot_deformation_topic(f)] == 45
+    log = [m.log_time_ns for m in ep.messages()]
+    assert (np.diff(log) >= 0).all()
+    cmd = [m.message for m in ep.messages([ROBOT_HAND_COMMAND])]
+    assert len(cmd[0].positions) == 22 and cmd[0].names[0] == "thumb_CMC_FE"
+    # the robot follows its commands one control period late
+    state = [m.message for m in ep.messages([ROBOT_HAND_STATE])]
+    lag = np.array(state[100].positions) - np.array(cmd[97].positions)
+    assert np.abs(lag).max() < 0.02
+    assert "robot, cup" in capsys.readouterr().out
+
+
+def test_robot_mode_needs_the_simulated_rig(tmp_path: Path) -> None:
+    assert main(["--task", "t", "--rig", str(tmp_path / "r.toml"), "--robot",
+                 "--out", str(tmp_path)]) == 2  # fmt: skip

@@ -1,0 +1,1 @@
+"""The episode archive: message schemas, topics, the writer, repair and the one reader."""

@@ -1,0 +1,65 @@
+"""`uvta-repair`: rebuild the summary and index of episodes whose recorder was killed."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from uvta.archive.layout import find_unfinished
+from uvta.archive.writer import is_being_written, is_finished, repair_episode
+
+
+def _targets(paths: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            out.extend(find_unfinished(p))
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f"{p}: no such file or folder")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: repair each unfinished episode named or found under a folder."""
+    p = argparse.ArgumentParser(
+        prog="uvta-repair",
+        description="Repair MCAP episodes left unfinished by a killed recorder: keeps every "
+        "chunk that reached the disk and rebuilds the summary and index. The original is kept "
+        "beside the repaired file as <name>.mcap.unfinished unless --no-backup.",
+    )
+    p.add_argument("paths", nargs="+", type=Path, help="episode files or archive folders")
+    p.add_argument("--no-backup", action="store_true", help="do not keep the original file")
+    args = p.parse_args(argv)
+    try:
+        targets = _targets(args.paths)
+    except FileNotFoundError as e:
+        print(f"uvta-repair: {e}", file=sys.stderr)
+        return 2
+    failed = 0
+    for path in targets:
+        if is_being_written(path):
+            print(f"{path}: being recorded right now; left alone")
+            continue
+        if is_finished(path):
+            print(f"{path}: already complete; nothing to do")
+            continue
+        try:
+            r = repair_episode(path, backup=not args.no_backup)
+        except OSError as e:
+            print(f"{path}: repair failed: {e}", file=sys.stderr)
+            failed += 1
+            continue
+        print(
+            f"{path}: repaired, {r.messages} messages on {r.channels} channels kept, "
+            f"{r.lost_tail_bytes} bytes of torn tail dropped"
+        )
+    if not targets:
+        print("no unfinished episodes found")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
