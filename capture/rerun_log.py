@@ -389,7 +389,9 @@ class RerunLogger:
 
     def _log_hand_style(self, entity: str, rgb: np.ndarray) -> None:
         # The palm and the colours never change: static, so that each update is the strips only.
-        model = self._exo_model.chain_points if entity == EXO_HAND else self._hand_model.chain_points
+        model = (
+            self._exo_model.chain_points if entity == EXO_HAND else self._hand_model.chain_points
+        )
         bases = np.array([c[1] for c in model(np.zeros(len(JOINT_NAMES)))])
         palm = np.vstack([[0.0, 0.0, 0.0], bases, [0.0, 0.0, 0.0]])
         grey = np.array([180, 180, 180], np.uint8)
