@@ -3,7 +3,8 @@
 Wire protocol (docs/protocols.md, "Exoskeleton"): the host sends SYNC (COB-ID 0x080, one
 byte: the CANopen SYNC counter, 1..240 then back to 1); each node n answers TPDO1 on 0x180+n
 with byte 0 = the counter it latched and bytes 1-7 = a 56-bit little-endian integer of four
-14-bit counts. Nodes send a heartbeat on 0x700+n at 1 Hz. Node n carries joints 4(n-1).. in Sharpa order.
+14-bit counts. Nodes send a heartbeat on 0x700+n at 1 Hz. Node n carries joints 4(n-1).. in
+Sharpa order.
 """
 
 from __future__ import annotations
