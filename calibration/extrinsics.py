@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from uvta.calibration import fisheye
 
 from uvta.rig_calibration import CalibrationError
+from uvta.tomlsection import tomllib
 
 HAND_EYE_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI,
@@ -330,11 +331,6 @@ def load_transform(path: Path, key: str = "ee_T_camera") -> np.ndarray:
         raise CalibrationError(f"{path}: cannot read it ({e.strerror})") from None
     try:
         if path.suffix.lower() == ".toml":
-            try:
-                import tomllib
-            except ModuleNotFoundError:  # Python 3.10
-                import tomli as tomllib  # type: ignore[no-redef]
-
             doc: Any = tomllib.loads(text)
         else:
             doc = json.loads(text)

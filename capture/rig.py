@@ -6,18 +6,11 @@ warnings: a typo in a lab's rig file must not silently record with defaults.
 
 from __future__ import annotations
 
-import dataclasses
-import re
-import sys
-import types
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union, get_args, get_origin, get_type_hints
+from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - 3.10
-    import tomli as tomllib
+from uvta.tomlsection import line_of, section, tomllib
 
 
 class RigFileError(ValueError):
@@ -83,46 +76,13 @@ class Rig:
     text: str = field(default="", repr=False)  # the file as read, stored in each episode
 
 
+_POSITIVE = ("rate_hz", "fps", "width", "height", "bitrate", "buffers")
 _SECTIONS: dict[str, type] = {
     "fsr": FsrSection,
     "exo": ExoSection,
     "camera": CameraSection,
     "trackers": TrackersSection,
 }
-
-
-def _line_of(text: str, section: str, key: str | None) -> int:
-    """1-based line of `key` inside `[section]` (or of the header), 0 when not found."""
-    current = None
-    for n, line in enumerate(text.splitlines(), 1):
-        stripped = line.split("#", 1)[0].strip()
-        header = re.fullmatch(r"\[\s*([A-Za-z0-9_.-]+)\s*\]", stripped)
-        if header:
-            current = header.group(1)
-            if key is None and current == section:
-                return n
-            continue
-        if current == section and key and re.match(rf"{re.escape(key)}\s*=", stripped):
-            return n
-    return 0
-
-
-def _type_ok(value: Any, annotation: Any) -> bool:
-    if get_origin(annotation) in (Union, types.UnionType):
-        return any(_type_ok(value, a) for a in get_args(annotation))
-    if annotation is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if annotation is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, annotation)
-
-
-def _type_name(annotation: Any) -> str:
-    if get_origin(annotation) in (Union, types.UnionType):
-        return " or ".join(_type_name(a) for a in get_args(annotation))
-    return {int: "an integer", float: "a number", str: "a string", bool: "true/false"}.get(
-        annotation, str(annotation)
-    )
 
 
 def parse_rig(text: str, source: str = "<rig>") -> Rig:
@@ -134,31 +94,20 @@ def parse_rig(text: str, source: str = "<rig>") -> Rig:
     sections: dict[str, Any] = {}
     for name, body in data.items():
         cls = _SECTIONS.get(name)
-        where = f"{source}:{_line_of(text, name, None) or '?'}"
         if cls is None:
             raise RigFileError(
-                f"{where}: unknown section [{name}]; known sections: "
-                + ", ".join(f"[{s}]" for s in _SECTIONS)
+                f"{source}:{line_of(text, name) or '?'}: unknown section [{name}]; known "
+                "sections: " + ", ".join(f"[{s}]" for s in _SECTIONS)
             )
-        if not isinstance(body, dict):
-            raise RigFileError(f"{where}: '{name}' must be a [{name}] table")
-        hints = get_type_hints(cls)
-        known = {f.name for f in dataclasses.fields(cls)}
-        for key, value in body.items():
-            where = f"{source}:{_line_of(text, name, key) or '?'}"
-            if key not in known:
+        built = section(cls, body, name, error=RigFileError, where=source, text=text)
+        for key in body:
+            value = getattr(built, key)
+            if key.endswith(_POSITIVE) and isinstance(value, int | float) and value <= 0:
                 raise RigFileError(
-                    f"{where}: unknown key '{key}' in [{name}]; known keys: "
-                    + ", ".join(sorted(known))
+                    f"{source}:{line_of(text, name, key) or '?'}: [{name}] {key} must be "
+                    f"positive, got {value}"
                 )
-            if not _type_ok(value, hints[key]):
-                raise RigFileError(
-                    f"{where}: [{name}] {key} = {value!r} must be {_type_name(hints[key])}"
-                )
-            positive = ("rate_hz", "fps", "width", "height", "bitrate", "buffers")
-            if key.endswith(positive) and not isinstance(value, bool) and value <= 0:
-                raise RigFileError(f"{where}: [{name}] {key} must be positive, got {value}")
-        sections[name] = cls(**body)
+        sections[name] = built
     return Rig(**sections, source=source, text=text)
 
 

@@ -10,7 +10,6 @@ Sharpa order.
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +19,7 @@ import can
 import numpy as np
 from uvta.drivers.base import DeviceError
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - 3.10 only
-    import tomli as tomllib
+from uvta.tomlsection import read_toml
 
 SYNC_ID = 0x080
 TPDO1_BASE = 0x180
@@ -141,17 +137,9 @@ class ExoCalibration:
     def load(cls, path: str | Path) -> ExoCalibration:
         """Read a calibration TOML file (`zero`, `direction`, optional `joints`)."""
         where = f"calibration={path}"
-        try:
-            with open(path, "rb") as f:
-                doc = tomllib.load(f)
-        except FileNotFoundError:
-            raise DeviceError("exo", where, "file not found", "check the path") from None
-        except OSError as e:
-            raise DeviceError(
-                "exo", where, f"cannot read: {e.strerror}", "check the path"
-            ) from None
-        except tomllib.TOMLDecodeError as e:
-            raise DeviceError("exo", where, f"not valid TOML: {e}", "fix the syntax") from None
+        doc, _ = read_toml(
+            Path(path), lambda why: DeviceError("exo", where, why, "give the exo calibration TOML")
+        )
         joints = doc.get("joints")
         if joints is not None and tuple(joints) != _joint_names():
             raise DeviceError(

@@ -7,17 +7,12 @@ of fingertip error one unit (of direction, or one radian) is worth.
 
 from __future__ import annotations
 
-import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from uvta.hand import JOINT_NAMES
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - 3.10 only
-    import tomli as tomllib
+from uvta.tomlsection import read_toml, section
 
 DEFAULT_CONFIG = Path(__file__).with_name("retarget.toml")
 
@@ -81,47 +76,20 @@ class RetargetConfig:
 def load_config(path: str | Path | None = None) -> RetargetConfig:
     """Read a retargeting TOML file (default: the project's `retarget.toml`)."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise RetargetConfigError(f"retarget config {path}: file not found") from None
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise RetargetConfigError(f"retarget config {path}: cannot read: {e}") from None
+    doc, text = read_toml(path, lambda why: RetargetConfigError(f"retarget config {path}: {why}"))
     unknown = set(doc) - {"weights", "solver", "coupling"}
     if unknown:
         raise RetargetConfigError(
             f"retarget config {path}: unknown section {sorted(unknown)[0]!r}; "
             "expected [weights], [solver] and [[coupling]]"
         )
-    weights = _section(Weights, doc.get("weights", {}), "weights", path)
-    solver = _section(SolverSettings, doc.get("solver", {}), "solver", path)
+    where = f"retarget config {path}"
+    weights = section(Weights, doc.get("weights", {}), "weights", error=RetargetConfigError,
+                      where=where, text=text)  # fmt: skip
+    solver = section(SolverSettings, doc.get("solver", {}), "solver", error=RetargetConfigError,
+                     where=where, text=text)  # fmt: skip
     couplings = tuple(_coupling(c, k, path) for k, c in enumerate(doc.get("coupling", [])))
     return RetargetConfig(weights, couplings, solver)
-
-
-_KINDS: dict[str, tuple[type, ...]] = {"float": (int, float), "int": (int,), "bool": (bool,),
-                                      "str": (str,)}  # fmt: skip
-
-
-def _section(cls: type, values: dict[str, Any], name: str, path: Path) -> Any:
-    known = {f.name: str(f.type) for f in fields(cls)}
-    out = {}
-    for key, value in values.items():
-        if key not in known:
-            raise RetargetConfigError(
-                f"retarget config {path}: [{name}] has unknown key {key!r}; "
-                f"expected one of {', '.join(known)}"
-            )
-        kind = known[key]
-        if not isinstance(value, _KINDS[kind]) or (kind != "bool" and isinstance(value, bool)):
-            raise RetargetConfigError(
-                f"retarget config {path}: [{name}] {key} must be a {kind}, got {value!r}"
-            )
-        out[key] = float(value) if kind == "float" else value
-    try:
-        return cls(**out)
-    except ValueError as e:
-        raise RetargetConfigError(f"retarget config {path}: [{name}] {e}") from None
 
 
 def _coupling(doc: dict[str, Any], k: int, path: Path) -> Coupling:

@@ -10,7 +10,6 @@ frame. Fingertip frames follow the Sharpa convention: z along the distal phalanx
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -19,11 +18,7 @@ import numpy as np
 from uvta.ik.hand import rotation4, urdf_transform
 
 from uvta.hand import FINGERS, JOINT_NAMES
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - 3.10 only
-    import tomli as tomllib
+from uvta.tomlsection import read_toml
 
 DEFAULT_EXO = Path(__file__).with_name("exo_hand.toml")
 N_ENCODERS = len(JOINT_NAMES)
@@ -119,12 +114,7 @@ class ExoModel:
 def load_exo(path: str | Path | None = None) -> ExoModel:
     """Read an exoskeleton description TOML (default: the project's `exo_hand.toml`)."""
     path = Path(path) if path is not None else DEFAULT_EXO
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ExoModelError(f"exo model {path}: file not found; check the path") from None
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ExoModelError(f"exo model {path}: cannot read: {e}") from None
+    doc, _ = read_toml(path, lambda why: ExoModelError(f"exo model {path}: {why}"))
     where = f"exo model {path}"
     mount = doc.get("palm_T_exo", {})
     palm_T_exo = urdf_transform(

@@ -65,7 +65,8 @@ def test_rooms_import_one_way():
 
 
 def test_drivers_know_only_the_vocabulary():
-    allowed = ("uvta.drivers", "uvta.hand")
+    # the vocabulary, and the TOML loader every config file shares
+    allowed = ("uvta.drivers", "uvta.hand", "uvta.tomlsection")
     bad = [f"{m} -> {d}" for m, deps in _graph().items() if m.startswith("uvta.drivers")
            for d in deps if not d.startswith(allowed)]  # fmt: skip
     assert not bad, bad

@@ -9,16 +9,11 @@ the wrong type is a one-line `ConfigError` naming the key and the file.
 from __future__ import annotations
 
 import dataclasses
-import sys
-import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - 3.10 only
-    import tomli as tomllib
+from uvta.tomlsection import read_toml, section
 
 CONFIG_DIR = Path(__file__).with_name("configs")
 PACKAGED = ("full", "tiny")
@@ -176,26 +171,28 @@ def load_config(name_or_path: str | Path) -> RunConfig:
     """Read a packaged config ("full", "tiny") or a user's TOML file."""
     text = str(name_or_path)
     path = CONFIG_DIR / f"{text}.toml" if text in PACKAGED else Path(text)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
+    if not path.exists():
         raise ConfigError(
             f"config {path}: file not found (packaged configs: {', '.join(PACKAGED)})"
-        ) from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"config {path}: cannot read: {e}") from None
-    return config_from_dict(doc, str(path))
+        )
+    doc, text = read_toml(path, lambda why: ConfigError(f"config {path}: {why}"))
+    return config_from_dict(doc, str(path), text)
 
 
-def config_from_dict(doc: dict[str, Any], source: str = "<dict>") -> RunConfig:
+def config_from_dict(
+    doc: dict[str, Any], source: str = "<dict>", text: str | None = None
+) -> RunConfig:
     """Build a checked `RunConfig` from `{"model": {...}, "train": {...}}` tables."""
     unknown = sorted(set(doc) - {"model", "train"})
     if unknown:
         raise ConfigError(
             f"config {source}: unknown table {unknown[0]!r}; expected [model] and [train]"
         )
-    model = _section(ModelConfig, doc.get("model", {}), "model", source)
-    train = _section(TrainConfig, doc.get("train", {}), "train", source)
+    where = f"config {source}"
+    model = section(ModelConfig, doc.get("model", {}), "model", error=ConfigError, where=where,
+                    text=text, skip=("source",))  # fmt: skip
+    train = section(TrainConfig, doc.get("train", {}), "train", error=ConfigError, where=where,
+                    text=text, skip=("source",))  # fmt: skip
     return RunConfig(model, train, source)
 
 
@@ -211,42 +208,3 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
-
-
-def _check(value: Any, kind: Any) -> Any:
-    """`value` as `kind` (int, float, bool, str or tuple[...]), or None if it is not one."""
-    if typing.get_origin(kind) is tuple:
-        item = typing.get_args(kind)[0]
-        if not isinstance(value, list):
-            return None
-        items = [_check(v, item) for v in value]
-        return None if any(v is None for v in items) else tuple(items)
-    if isinstance(value, bool) != (kind is bool):
-        return None
-    if kind is float and isinstance(value, (int, float)):
-        return float(value)
-    return value if isinstance(value, kind) else None
-
-
-def _section(cls: type, values: Any, name: str, source: str) -> Any:
-    if not isinstance(values, dict):
-        raise ConfigError(f"config {source}: {name} must be a table [{name}]")
-    hints = typing.get_type_hints(cls)
-    known = [f.name for f in fields(cls) if f.name != "source"]
-    out = {}
-    for key, value in values.items():
-        if key not in known:
-            raise ConfigError(
-                f"config {source}: [{name}] has unknown key {key!r}; "
-                f"expected one of {', '.join(known)}"
-            )
-        kind = hints[key]
-        checked = _check(value, kind)
-        if checked is None:
-            shown = getattr(kind, "__name__", None) or str(kind).replace("typing.", "")
-            raise ConfigError(f"config {source}: [{name}] {key} must be {shown}, got {value!r}")
-        out[key] = checked
-    try:
-        return cls(**out)
-    except ValueError as e:
-        raise ConfigError(f"config {source}: [{name}] {e}") from None

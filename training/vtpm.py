@@ -15,13 +15,8 @@ from typing import Any
 
 import numpy as np
 
-try:
-    import tomllib
-except ImportError:  # Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
-
-
 from uvta.hand import FINGERS
+from uvta.tomlsection import read_toml
 
 DEFAULT_CONFIG = Path(__file__).with_name("vtpm.toml")
 _ENCODINGS = {"mono8": np.uint8, "8UC1": np.uint8, "mono16": np.uint16, "16UC1": np.uint16,
@@ -77,10 +72,7 @@ class VtpmConfig:
     def load(cls, path: Path | str = DEFAULT_CONFIG) -> VtpmConfig:
         """Read and check a layout file (see training/vtpm.toml)."""
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise VtpmConfigError(f"{path}: cannot read the VTPM layout ({e})") from None
+        doc, _ = read_toml(path, lambda why: VtpmConfigError(f"VTPM layout {path}: {why}"))
 
         def need(d: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
             if key not in d:

@@ -171,7 +171,7 @@ def test_vendor_urdf_gives_the_same_answers(
 def test_config_errors_name_file_and_key(tmp_path: Path) -> None:
     bad = tmp_path / "r.toml"
     bad.write_text("[weights]\nposition = 'a lot'\n")
-    with pytest.raises(RetargetConfigError, match="position must be a float"):
+    with pytest.raises(RetargetConfigError, match=r"position = .* must be a number"):
         load_config(bad)
     bad.write_text('[[coupling]]\nname = "x"\njoints = { thumb_XYZ = 1.0 }\n')
     with pytest.raises(RetargetConfigError, match="unknown joint 'thumb_XYZ'"):

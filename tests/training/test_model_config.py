@@ -78,7 +78,7 @@ def test_int_is_accepted_for_float(tmp_path: Path) -> None:
         ("[model]\nimage_sise = 64\n", ["image_sise", "unknown key"]),
         ("[train]\nbatch_size = 2.5\n", ["batch_size", "int"]),
         ("[model]\nvit_depth = true\n", ["vit_depth", "int"]),
-        ("[model]\nuse_proprio = 1\n", ["use_proprio", "bool"]),
+        ("[model]\nuse_proprio = 1\n", ["use_proprio", "true/false"]),
         ('[model]\nunet_widths = [32, "64"]\n', ["unet_widths"]),
         ("[model]\nunet_widths = 32\n", ["unet_widths"]),
         ("[model]\nbeta_schedule = 3\n", ["beta_schedule", "str"]),
@@ -86,7 +86,7 @@ def test_int_is_accepted_for_float(tmp_path: Path) -> None:
         ("[model]\nhorizon = 10\n", ["horizon"]),
         ("[model]\ninference_steps = 60\n", ["inference_steps"]),
         ('[train]\nbf16 = "maybe"\n', ["bf16"]),
-        ("[model\n", ["cannot read"]),
+        ("[model\n", ["not valid TOML"]),
     ],
 )
 def test_errors_name_key_and_file(tmp_path: Path, body: str, words: list[str]) -> None:
