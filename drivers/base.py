@@ -147,8 +147,78 @@ def thread_cpu_seconds(thread_ids: list[int]) -> float:
     return total
 
 
+class Loops:
+    """The threads a device (or an emulator) runs until it is stopped, and their CPU time.
+
+    The one thread lifecycle of the project: `start` runs each named loop on its own daemon
+    thread, `stop` sets `stop_event` (every loop watches it) and joins them, and the CPU time of
+    the loops' threads is counted while they run and kept after they exit.
+    """
+
+    def __init__(self) -> None:
+        self.stop_event = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._ids: list[int] = []
+        self._cpu_base = 0.0  # CPU time of threads that already exited
+        self._lock = threading.Lock()
+
+    @property
+    def started(self) -> bool:
+        """Whether loops were started and not yet stopped."""
+        return bool(self._threads)
+
+    @property
+    def alive(self) -> bool:
+        """Whether every started loop is still running."""
+        return bool(self._threads) and all(t.is_alive() for t in self._threads)
+
+    def start(self, *loops: tuple[str, Callable[[], None]]) -> None:
+        """Run each `(thread name, loop)` on its own thread until `stop()`."""
+        if self._threads:
+            raise RuntimeError("already started")
+        self.stop_event.clear()
+        self._threads = [
+            threading.Thread(target=self._run, args=(loop,), name=name, daemon=True)
+            for name, loop in loops
+        ]
+        for t in self._threads:
+            t.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Ask every loop to end and wait up to `timeout_s` for each; safe to call twice."""
+        self.stop_event.set()
+        threads, self._threads = self._threads, []
+        for t in threads:
+            if t is not threading.current_thread():
+                t.join(timeout=timeout_s)
+
+    def cpu_seconds(self) -> float:
+        """CPU time the loops' threads have used so far."""
+        with self._lock:
+            ids, base = list(self._ids), self._cpu_base
+        return base + thread_cpu_seconds(ids)
+
+    def _run(self, loop: Callable[[], None]) -> None:
+        tid = threading.get_native_id()
+        with self._lock:
+            self._ids.append(tid)
+        try:
+            loop()
+        finally:
+            spent = thread_cpu_seconds([tid])
+            with self._lock:
+                self._ids.remove(tid)
+                self._cpu_base += spent
+
+
 class Device(abc.ABC):
-    """A rig device: `start(sink)` begins delivery on the driver's own threads."""
+    """A rig device: `start(sink)` begins delivery on the driver's own threads.
+
+    The lifecycle is here, once: a driver writes `_open(sink)` (open the device, raise
+    `DeviceError` for a user mistake, return its loops), its loops (which end when
+    `self._stop_event` is set) and, where needed, `_wake()` (unblock a loop waiting on the
+    device) and `_close()` (release it after the loops ended).
+    """
 
     #: stream name used on every sample, e.g. "fsr", "exo", "camera/wrist"
     stream: str
@@ -156,42 +226,48 @@ class Device(abc.ABC):
     #: it to the host clock), "host" (already host monotonic ns, e.g. V4L2 buffer stamps or
     #: the host's SYNC send time) or "none" (always None: arrival time is all there is)
     device_clock: str = "device"
+    #: how long `stop()` waits for each loop (a blocked device read can take a while)
+    join_timeout_s: float = 5.0
 
     def __init__(self, stream: str) -> None:
         self.stream = stream
         self._health = Health()
         self._lock = threading.Lock()
-        self._thread_ids: list[int] = []
-        self._cpu_base = 0.0  # CPU time of threads that already exited
+        self._loops = Loops()
+        self._stop_event = self._loops.stop_event
 
-    @abc.abstractmethod
     def start(self, sink: SampleSink) -> None:
         """Open the device and deliver samples to `sink` until `stop()`."""
+        if self._loops.started:
+            raise RuntimeError(f"{self.stream}: already started")
+        self._stop_event.clear()
+        self._loops.start(*self._open(sink))
 
-    @abc.abstractmethod
     def stop(self) -> None:
         """Stop delivery and release the device; safe to call twice."""
+        self._stop_event.set()
+        self._wake()
+        self._loops.stop(self.join_timeout_s)
+        self._close()
+        self._note(state="stopped")
+
+    @abc.abstractmethod
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
+        """Open the device (user mistakes raise DeviceError here, in the caller's thread) and
+        return the loops to run, as (thread name, callable)."""
+
+    def _wake(self) -> None:  # noqa: B027 - an optional hook
+        """Unblock loops waiting on the device once `_stop_event` is set (default: nothing)."""
+
+    def _close(self) -> None:  # noqa: B027 - an optional hook
+        """Release the device after the loops have ended (default: nothing)."""
 
     def health(self) -> Health:
         """A snapshot of the health counters."""
         with self._lock:
             h = Health(**{**self._health.__dict__, "extra": dict(self._health.extra)})
-        h.cpu_s = self._cpu_base + thread_cpu_seconds(self._thread_ids)
+        h.cpu_s = self._loops.cpu_seconds()
         return h
-
-    def _register_thread(self) -> None:
-        """Called first thing inside each driver thread so its CPU time is counted."""
-        with self._lock:
-            self._thread_ids.append(threading.get_native_id())
-
-    def _unregister_thread(self) -> None:
-        """Called last thing inside a driver thread: keep its CPU time after it exits."""
-        tid = threading.get_native_id()
-        spent = thread_cpu_seconds([tid])
-        with self._lock:
-            if tid in self._thread_ids:
-                self._thread_ids.remove(tid)
-                self._cpu_base += spent
 
     def _note(self, **changes: Any) -> None:
         """Update health fields under the lock."""

@@ -16,7 +16,7 @@ import abc
 import logging
 import os
 import stat
-import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -278,8 +278,6 @@ class FisheyeCamera(Device):
         self._stall_periods = stall_periods
         self._reopen_after_ns = int(reopen_after_s * _NS)
         self._period_ns = _NS / (nominal_fps or 30.0)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._last_frame_ns = 0  # arrival of the last frame (or of the last open)
         self._stalled = False
         self._reset_anchors()
@@ -295,28 +293,17 @@ class FisheyeCamera(Device):
                             config.exposure)  # fmt: skip
         return cls(source, config.stream, config.fps)
 
-    def start(self, sink: SampleSink) -> None:
-        if self._thread is not None and self._thread.is_alive():
-            raise RuntimeError(f"{self.source.describe()} is already started")
+    # A V4L2 read can block for a frame period (10 s on a dead device); the grab loop closes
+    # the source itself when it gets out.
+    join_timeout_s = 12.0
+
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
         self.source.open()  # user mistakes raise DeviceError here, in the caller's thread
         fps = self._nominal_fps or self.source.fps or 30.0
         self._period_ns = _NS / fps
-        self._stop.clear()
         self._last_frame_ns = monotonic_ns()
         self._note(state="running", message="")
-        self._thread = threading.Thread(
-            target=self._run, args=(sink,), name=f"grab {self.stream}", daemon=True
-        )
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        thread, self._thread = self._thread, None
-        if thread is not None:
-            # A V4L2 read can block for a frame period (10 s on a dead device); the thread
-            # closes the source itself when it gets out.
-            thread.join(timeout=12.0)
-        self._note(state="stopped")
+        return [(f"grab {self.stream}", lambda: self._run(sink))]
 
     def health(self) -> Health:
         self._check_stall(monotonic_ns())  # a stall shows even while read() is blocked
@@ -325,9 +312,8 @@ class FisheyeCamera(Device):
     # -- grab thread -------------------------------------------------------------------------
 
     def _run(self, sink: SampleSink) -> None:
-        self._register_thread()
         try:
-            while not self._stop.is_set():
+            while not self._stop_event.is_set():
                 called = monotonic_ns()
                 try:
                     frame = self.source.read()
@@ -339,11 +325,10 @@ class FisheyeCamera(Device):
                     self._on_frame(frame, now, sink)
                     continue
                 if now - called < 1_000_000:  # failing fast (unplugged): do not spin
-                    self._stop.wait(min(self._period_ns / _NS, 0.05))
+                    self._stop_event.wait(min(self._period_ns / _NS, 0.05))
                 self._on_miss(monotonic_ns())
         finally:
             self.source.close()
-            self._unregister_thread()
 
     def _reset_anchors(self) -> None:
         """Forget the last counter and timestamp (start, reopen): no drops across the gap."""
@@ -428,7 +413,7 @@ class FisheyeCamera(Device):
         gap_s = (since - self._last_frame_ns) / _NS
         self._note(state="reconnecting", message=f"{desc}: no frame for {gap_s:.1f} s, reopening")
         backoff = 0.2
-        while not self._stop.is_set():
+        while not self._stop_event.is_set():
             self.source.close()
             try:
                 self.source.open()
@@ -437,7 +422,7 @@ class FisheyeCamera(Device):
                 with self._lock:
                     self._health.extra["reopen_failures"] += 1  # type: ignore[operator]
                     self._health.message = f"reopen failed: {exc}"
-            self._stop.wait(backoff)
+            self._stop_event.wait(backoff)
             backoff = min(backoff * 2.0, 5.0)
         else:
             return

@@ -16,6 +16,7 @@ import re
 import select
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,36 +104,24 @@ class ExoDriver(Device):
         _validate(cfg, self._name)
         self._bus: can.BusABC | None = None
         self._bus_ok = threading.Event()
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
         self._sent: collections.deque[tuple[int, int]] = collections.deque()
         self._stats: collections.Counter[str] = collections.Counter()
         self._last_error = ""
         self._last_error_ns = 0
 
-    def start(self, sink: SampleSink) -> None:
-        """Open the bus and deliver one `ExoReading` sample per answered SYNC period."""
-        if self._threads:
-            raise RuntimeError("ExoDriver already started")
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
+        """Open the bus; one `ExoReading` sample per answered SYNC period goes to `sink`."""
         self._bus = self._open_bus()
         self._bus_ok.set()
-        self._stop.clear()
         self._sent.clear()
         self._note(state="running", message="")
-        self._threads = [threading.Thread(target=self._read_loop, args=(sink,), daemon=True)]
+        loops = [("exo-read", lambda: self._read_loop(sink))]
         if self.config.send_sync:
-            self._threads.append(threading.Thread(target=self._sync_loop, daemon=True))
-        for t in self._threads:
-            t.start()
+            loops.append(("exo-sync", self._sync_loop))
+        return loops
 
-    def stop(self) -> None:
-        """Stop sending SYNC and reading, and shut the bus down; safe to call twice."""
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5.0)
-        self._threads = []
+    def _close(self) -> None:
         self._close_bus()
-        self._note(state="stopped")
 
     def _open_bus(self) -> can.BusABC:
         cfg = self.config
@@ -171,7 +160,7 @@ class ExoDriver(Device):
         self._error(f"bus read failed: {_first_line(err)}", "read_errors")
         self._close_bus()
         self._note(state="reconnecting", message=f"bus lost ({_first_line(err)}); reopening")
-        while not self._stop.wait(self.config.reconnect_s):
+        while not self._stop_event.wait(self.config.reconnect_s):
             try:
                 self._bus = self._open_bus()
             except DeviceError as e:
@@ -186,36 +175,31 @@ class ExoDriver(Device):
 
     def _sync_loop(self) -> None:
         """Send SYNC at the sample rate; every period gets a seq, whether its send worked."""
-        self._register_thread()
-        try:
-            period = round(1e9 / self.config.rate_hz)
-            seq, due = 0, monotonic_ns()
-            while not self._stop.is_set():
-                now = monotonic_ns()
-                self._sent.append((seq, now))  # before the send, so no answer can precede it
-                bus = self._bus
-                if bus is not None and self._bus_ok.is_set():
-                    try:
-                        bus.send(sync_message(seq % SYNC_COUNTER_MAX + 1))
-                    except (can.CanError, OSError, ValueError) as e:
-                        self._error(f"SYNC send failed: {_first_line(e)}", "send_errors")
-                seq += 1
-                due += period
-                now = monotonic_ns()
-                # A short starvation (a busy host) is caught up with back-to-back SYNCs so
-                # that the rate holds; a long one restarts the schedule rather than flooding
-                # the bus, and is counted.
-                if now - due > _SYNC_CATCH_UP * period:
-                    self._count("sync_late")
-                    due = now
-                elif due > now:
-                    self._stop.wait((due - now) / 1e9)
-        finally:
-            self._unregister_thread()
+        period = round(1e9 / self.config.rate_hz)
+        seq, due = 0, monotonic_ns()
+        while not self._stop_event.is_set():
+            now = monotonic_ns()
+            self._sent.append((seq, now))  # before the send, so no answer can precede it
+            bus = self._bus
+            if bus is not None and self._bus_ok.is_set():
+                try:
+                    bus.send(sync_message(seq % SYNC_COUNTER_MAX + 1))
+                except (can.CanError, OSError, ValueError) as e:
+                    self._error(f"SYNC send failed: {_first_line(e)}", "send_errors")
+            seq += 1
+            due += period
+            now = monotonic_ns()
+            # A short starvation (a busy host) is caught up with back-to-back SYNCs so
+            # that the rate holds; a long one restarts the schedule rather than flooding
+            # the bus, and is counted.
+            if now - due > _SYNC_CATCH_UP * period:
+                self._count("sync_late")
+                due = now
+            elif due > now:
+                self._stop_event.wait((due - now) / 1e9)
 
     def _read_loop(self, sink: SampleSink) -> None:
         """Receive frames, assemble samples, watch the nodes; never raises."""
-        self._register_thread()
         cfg = self.config
         asm = Assembler(
             self.stream,
@@ -231,12 +215,11 @@ class ExoDriver(Device):
             self._read_frames(sink, asm, watch)
         finally:
             self._publish(asm, watch, monotonic_ns())
-            self._unregister_thread()
 
     def _read_frames(self, sink: SampleSink, asm: Assembler, watch: NodeWatch) -> None:
         sent, own_sync = self._sent, self.config.send_sync
         next_check = 0
-        while not self._stop.is_set():
+        while not self._stop_event.is_set():
             try:
                 msg = self._bus.recv(0.005)  # type: ignore[union-attr]
             except (ValueError, IndexError) as e:  # a garbled line from a serial adapter

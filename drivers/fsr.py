@@ -12,6 +12,7 @@ import os
 import select
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import serial
@@ -117,8 +118,6 @@ class FsrDriver(Device):
         self.config = config
         self._ser: serial.SerialBase | None = None
         self._port_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._decoder = FrameDecoder()
         self._cmd_seq = 0
         self._seq = CounterUnwrapper(16)
@@ -132,30 +131,21 @@ class FsrDriver(Device):
         self._replies = 0
         self._other = 0
 
-    def start(self, sink: SampleSink) -> None:
-        """Open the port, send start and set-rate, and begin delivering samples to `sink`."""
-        if self._thread is not None:
-            raise RuntimeError("FsrDriver already started")
-        ser = open_port(self.config)
-        self._stop.clear()
-        self._ser = ser
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
+        """Open the port, send start and set-rate; the reader loop delivers to `sink`."""
+        self._ser = open_port(self.config)
         self._send_setup()
         self._note(state="running", message="")
-        self._thread = threading.Thread(target=self._run, args=(sink,), name="fsr", daemon=True)
-        self._thread.start()
+        return [("fsr", lambda: self._run(sink))]
 
-    def stop(self) -> None:
-        """Stop the reader thread and close the port; safe to call twice."""
-        self._stop.set()
+    def _wake(self) -> None:
         with self._port_lock:
             if self._ser is not None:
                 with contextlib.suppress(Exception):  # only wakes a blocking pyserial read
                     self._ser.cancel_read()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+
+    def _close(self) -> None:
         self._close_port()
-        self._note(state="stopped")
 
     def send(self, op: int, arg: int = 0) -> bool:
         """Send one command to the board (no reply is awaited); False if it could not go."""
@@ -183,25 +173,21 @@ class FsrDriver(Device):
                 ser.close()
 
     def _run(self, sink: SampleSink) -> None:
-        self._register_thread()
-        try:
-            while not self._stop.is_set():
-                ser = self._ser
-                if ser is None:
-                    self._reopen()
-                    continue
-                try:
-                    data = self._read(ser)
-                except (serial.SerialException, OSError, TypeError, AttributeError) as e:
-                    if not self._stop.is_set():
-                        self._lost(e)
-                    continue
-                if data:
-                    self._consume(data, time.monotonic_ns(), sink)
-                    if self.config.min_read_interval_s > 0:
-                        self._stop.wait(self.config.min_read_interval_s)
-        finally:
-            self._unregister_thread()
+        while not self._stop_event.is_set():
+            ser = self._ser
+            if ser is None:
+                self._reopen()
+                continue
+            try:
+                data = self._read(ser)
+            except (serial.SerialException, OSError, TypeError, AttributeError) as e:
+                if not self._stop_event.is_set():
+                    self._lost(e)
+                continue
+            if data:
+                self._consume(data, time.monotonic_ns(), sink)
+                if self.config.min_read_interval_s > 0:
+                    self._stop_event.wait(self.config.min_read_interval_s)
 
     def _read(self, ser: serial.SerialBase) -> bytes:
         """What the port holds now, waiting up to the read timeout for the first byte."""
@@ -235,7 +221,7 @@ class FsrDriver(Device):
         try:
             ser = _connect(self.config)
         except (serial.SerialException, OSError, ValueError):
-            self._stop.wait(self.config.reconnect_interval_s)
+            self._stop_event.wait(self.config.reconnect_interval_s)
             return
         with self._port_lock:
             self._ser = ser

@@ -30,6 +30,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.connection import wait as wait_ready
@@ -237,8 +238,6 @@ class ChildTrackerSource(TrackerSource):
         self._options = dict(options or {})
         self._start_timeout_s = start_timeout_s
         self._backoff_s = backoff_s
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
         self._child: _Child | None = None
         self._send_lock = threading.Lock()
         self._last_dev: tuple[int, int] | None = None  # (device ns, arrival ns) last delivered
@@ -251,29 +250,20 @@ class ChildTrackerSource(TrackerSource):
         child = self._child
         return child.proc.pid if child is not None else None
 
-    def start(self, sink: SampleSink) -> None:
-        """Start the child, wait for its first word, then supervise it on a reader thread."""
-        if self._thread is not None:
-            return
+    join_timeout_s = 10.0  # the reader stops the child politely, then by signal
+
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
+        """Start the child and wait for its first word; the reader loop supervises it."""
         self._activate(sink)
-        self._stop_event.clear()
         child = self._spawn()
         error = self._await_first(child, monotonic_ns() + int(self._start_timeout_s * 1e9))
         if error is not None:
             self._shutdown(child)
             self._deactivate()
             raise DeviceError("tracker", error[1], error[2], error[3])
-        self._thread = threading.Thread(
-            target=self._supervise, args=(child,), name=f"{self.stream}-reader", daemon=True
-        )
-        self._thread.start()
+        return [(f"{self.stream}-reader", lambda: self._supervise(child))]
 
-    def stop(self) -> None:
-        """Stop the child (politely, then by signal) and the reader thread."""
-        self._stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10.0)
-            self._thread = None
+    def _close(self) -> None:
         self._deactivate()
 
     def send_command(self, *msg: Any) -> bool:
@@ -318,7 +308,6 @@ class ChildTrackerSource(TrackerSource):
         return None
 
     def _supervise(self, child: _Child | None) -> None:
-        self._register_thread()
         failures = 0
         try:
             while not self._stop_event.is_set():
@@ -339,7 +328,6 @@ class ChildTrackerSource(TrackerSource):
         finally:
             if child is not None:
                 self._shutdown(child, drain=True)
-            self._unregister_thread()
 
     def _pump(self, child: _Child, timeout_s: float) -> bool:
         """Handle what the child sent; False once it is gone."""

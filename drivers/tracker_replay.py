@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -131,49 +132,33 @@ class ReplayTrackerSource(TrackerSource):
         self.records = read_pose_file(path)
         self.speed = speed
         self.done = threading.Event()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
 
-    def start(self, sink: SampleSink) -> None:
-        """Begin replaying to `sink`."""
-        if self._thread is not None:
-            return
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
         self._activate(sink)
-        self._stop_event.clear()
         self.done.clear()
-        self._thread = threading.Thread(target=self._run, name=f"{self.stream}-replay", daemon=True)
-        self._thread.start()
+        return [(f"{self.stream}-replay", self._run)]
 
-    def stop(self) -> None:
-        """Stop replaying."""
-        self._stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _close(self) -> None:
         self._deactivate()
 
     def _run(self) -> None:
-        self._register_thread()
-        try:
-            rec, n = self.records, len(self.records.t_ns)
-            host0 = monotonic_ns()
-            i = 0
-            while i < n and not self._stop_event.is_set():
-                due = host0 + (rec.t_ns[i] - rec.t_ns[0]) / self.speed
-                now = monotonic_ns()
-                if due > now:
-                    self._check_tracking(now)
-                    self._stop_event.wait(min((due - now) / 1e9, 0.02))
-                    continue
-                self._deliver(
-                    rec.serial[i],
-                    rec.position[i],
-                    rec.quaternion[i],
-                    rec.tracking[i],
-                    int(rec.t_ns[i]),
-                    now,
-                )
-                i += 1
-            self.done.set()
-        finally:
-            self._unregister_thread()
+        rec, n = self.records, len(self.records.t_ns)
+        host0 = monotonic_ns()
+        i = 0
+        while i < n and not self._stop_event.is_set():
+            due = host0 + (rec.t_ns[i] - rec.t_ns[0]) / self.speed
+            now = monotonic_ns()
+            if due > now:
+                self._check_tracking(now)
+                self._stop_event.wait(min((due - now) / 1e9, 0.02))
+                continue
+            self._deliver(
+                rec.serial[i],
+                rec.position[i],
+                rec.quaternion[i],
+                rec.tracking[i],
+                int(rec.t_ns[i]),
+                now,
+            )
+            i += 1
+        self.done.set()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+from uvta.drivers.base import Loops
 from uvta.drivers.exo_codec import (
     N_JOINTS,
     NODES,
@@ -192,10 +193,10 @@ class EncoderNodes:
     def __init__(self, bus: can.BusABC, config: EmulatorConfig | None = None) -> None:
         self.bus = bus
         self.nodes = NodeSet(config)
-        self._stop = threading.Event()
+        self._loops = Loops()
+        self._stop = self._loops.stop_event
         self._sync: SyncClock | None = None
         self._errors: list[int] = []
-        self._thread = threading.Thread(target=self._run, name="exo-emulator", daemon=True)
 
     @classmethod
     def on_virtual(cls, channel: str, config: EmulatorConfig | None = None) -> EncoderNodes:
@@ -204,14 +205,12 @@ class EncoderNodes:
 
     def start(self) -> EncoderNodes:
         """Begin answering; returns self."""
-        self._thread.start()
+        self._loops.start(("exo-emulator", self._run))
         return self
 
     def stop(self) -> None:
         """Stop the thread and shut the bus handle down; safe twice."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
+        self._loops.stop()
         self.bus.shutdown()
 
     def __enter__(self) -> EncoderNodes:

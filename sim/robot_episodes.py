@@ -3,8 +3,8 @@
 `uvta-capture --task T --sim --robot` writes episodes in the robot contract (README "Robot
 episodes") from the same scripted task as the human rig, with the fixed scene and start pose
 of robot data collection: one demonstration per episode, only whether the cup is full varies.
-The operator's teleoperation commands are the scene's motion; the robot follows them one
-control period late, and the camera and fingertip sensors observe the robot as it is.
+The operator's teleoperation commands are the scene's motion; the robot reaches each command
+`follow_lag_s` (1/30 s) later, and the camera and fingertip sensors observe the robot as it is.
 
 There is no robot wire protocol to emulate here (a lab converts its own teleop logs into
 this contract), so episodes are written as fast as they can be rendered, not in real time;

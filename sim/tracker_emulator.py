@@ -13,6 +13,7 @@ import resource
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -133,48 +134,30 @@ class SyntheticTrackerSource(TrackerSource):
         self._period_ns = 1e9 / rate_hz
         self._next_tick = 0
         self._tick_lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
 
     def lose_tracking(self, role: str, seconds: float, mode: str = "silent") -> None:
         """Lose tracking of `role` for `seconds` from the next tick on."""
         with self._tick_lock:  # so the tick being emitted right now is not half in, half out
             self.generator.lose(role, round(self._next_tick * self._period_ns), seconds, mode)
 
-    def start(self, sink: SampleSink) -> None:
-        """Begin delivering poses to `sink`."""
-        if self._thread is not None:
-            return
+    def _open(self, sink: SampleSink) -> list[tuple[str, Callable[[], None]]]:
         self._activate(sink)
-        self._stop_event.clear()
-        self._thread = threading.Thread(
-            target=self._run, name=f"{self.stream}-synthetic", daemon=True
-        )
-        self._thread.start()
+        return [(f"{self.stream}-synthetic", self._run)]
 
-    def stop(self) -> None:
-        """Stop delivery."""
-        self._stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _close(self) -> None:
         self._deactivate()
 
     def _run(self) -> None:
-        self._register_thread()
-        try:
-            t0 = monotonic_ns() - self._next_tick * self._period_ns  # a restart carries on
-            while not self._stop_event.is_set():
-                now = monotonic_ns()
-                while t0 + self._next_tick * self._period_ns <= now:  # catch up after a stall
-                    with self._tick_lock:
-                        self._emit(round(self._next_tick * self._period_ns))
-                        self._next_tick += 1
-                self._check_tracking(now)
-                due = t0 + self._next_tick * self._period_ns
-                self._stop_event.wait(max(0.0, (due - monotonic_ns()) / 1e9))
-        finally:
-            self._unregister_thread()
+        t0 = monotonic_ns() - self._next_tick * self._period_ns  # a restart carries on
+        while not self._stop_event.is_set():
+            now = monotonic_ns()
+            while t0 + self._next_tick * self._period_ns <= now:  # catch up after a stall
+                with self._tick_lock:
+                    self._emit(round(self._next_tick * self._period_ns))
+                    self._next_tick += 1
+            self._check_tracking(now)
+            due = t0 + self._next_tick * self._period_ns
+            self._stop_event.wait(max(0.0, (due - monotonic_ns()) / 1e9))
 
     def _emit(self, t_ns: int) -> None:
         for role, p, q, tracking in self.generator.poses(t_ns):

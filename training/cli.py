@@ -52,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--ablation",
         choices=list(ABLATIONS),
         default="full",
-        help="Table 1 variant: full, human_only, robot_only, no_tactile_prediction, "
-        "vision_only, with_proprio",
+        help="Table 1 variant: full, human_only, no_tactile_prediction, vision_only, "
+        "with_proprio; robot_only (no human episodes) is the 0-human point of the "
+        "scaling study, not a Table 1 row",
     )
     p.add_argument(
         "--human-episodes",

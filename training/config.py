@@ -1,9 +1,12 @@
 """Model and training settings of the UVTA policy, read from TOML.
 
-A file has a `[model]` and a `[train]` table; keys left out take the defaults below (the
-paper's settings, `configs/full.toml`). `load_config("tiny")` gives the small model used by
-tests and CPU smoke runs. Values are checked here, at the edge: an unknown key or a value of
-the wrong type is a one-line `ConfigError` naming the key and the file.
+A file has a `[model]` and a `[train]` table; keys left out take the defaults below
+(`configs/full.toml`). Where the paper states a value (Section IV and its appendix table) the
+default is the paper's; where it is silent the default is diffusion_policy's image U-Net recipe,
+which the paper's action head follows. Each field's comment says which. `load_config("tiny")`
+gives the small model used by tests and CPU smoke runs. Values are checked at the edge
+(uvta.tomlsection): an unknown key or a value of the wrong type is a one-line `ConfigError`
+naming the key, the file and its line.
 """
 
 from __future__ import annotations
@@ -26,29 +29,31 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Sizes and loss weights of the UVTA model (defaults: the paper's)."""
+    """Sizes and loss weights of the UVTA model ("paper": stated in the paper; "dp": the
+    diffusion_policy default, where the paper is silent; ViT-S's depth and heads are the
+    standard ViT-S's)."""
 
-    image_size: int = 224  # square wrist RGB image fed to the encoder
-    patch_size: int = 8  # ViT-S/8
-    vit_embed_dim: int = 384  # the visual token
-    vit_depth: int = 12
-    vit_heads: int = 6
-    tactile_dim: int = 20  # VTPM token: 5 fingertips x 4 regions
-    action_dim: int = 31  # per step: wrist (first wrist_dim) then hand joints
-    wrist_dim: int = 9  # 3-D relative translation + 6-D rotation; the 22 after are joints
-    horizon: int = 16  # steps per action chunk and per future tactile trajectory
-    unet_widths: tuple[int, ...] = (256, 512, 1024)
-    unet_kernel_size: int = 5
-    unet_groups: int = 8  # GroupNorm groups
-    diffusion_step_embed_dim: int = 256
-    tactile_hidden: int = 512  # tactile head: condition -> hidden (Mish) -> horizon x tactile
-    train_diffusion_steps: int = 50
-    inference_steps: int = 16  # DDIM reverse steps
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True  # clip the predicted clean chunk to [-1, 1] while sampling
-    wrist_loss_weight: float = 0.5
-    hand_loss_weight: float = 0.5
-    tactile_loss_weight: float = 0.2  # lambda
+    image_size: int = 224  # paper: square wrist RGB image fed to the encoder
+    patch_size: int = 8  # paper: ViT-S/8
+    vit_embed_dim: int = 384  # paper: the visual token
+    vit_depth: int = 12  # ViT-S
+    vit_heads: int = 6  # ViT-S
+    tactile_dim: int = 20  # paper: VTPM token, 5 fingertips x 4 regions
+    action_dim: int = 31  # paper: per step, wrist (first wrist_dim) then hand joints
+    wrist_dim: int = 9  # paper: 3-D relative translation + 6-D rotation; then 22 joints
+    horizon: int = 16  # paper: steps per action chunk and per future tactile trajectory
+    unet_widths: tuple[int, ...] = (256, 512, 1024)  # paper
+    unet_kernel_size: int = 5  # dp
+    unet_groups: int = 8  # dp: GroupNorm groups
+    diffusion_step_embed_dim: int = 256  # dp
+    tactile_hidden: int = 512  # paper: condition -> hidden (Mish) -> horizon x tactile
+    train_diffusion_steps: int = 50  # paper
+    inference_steps: int = 16  # paper: DDIM reverse steps
+    beta_schedule: str = "squaredcos_cap_v2"  # dp: the cosine schedule
+    clip_sample: bool = True  # dp: clip the predicted clean chunk to [-1, 1] while sampling
+    wrist_loss_weight: float = 0.5  # paper: the wrist and hand groups weigh equally
+    hand_loss_weight: float = 0.5  # paper
+    tactile_loss_weight: float = 0.2  # paper: lambda
     use_tactile_input: bool = True  # False: the condition is the visual token only
     use_tactile_head: bool = True  # False: no future-tactile head and no tactile loss
     use_proprio: bool = False  # True: the normalised joint state joins the condition
@@ -104,11 +109,12 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation settings of one co-training run (defaults: the paper's)."""
+    """Optimisation settings of one co-training run (the paper gives AdamW, batch 250 and 300
+    epochs; the rest is diffusion_policy's recipe, marked "dp")."""
 
-    batch_size: int = 250
-    epochs: int = 300
-    lr: float = 1e-4
+    batch_size: int = 250  # paper
+    epochs: int = 300  # paper
+    lr: float = 1e-4  # dp
     # AdamW as in diffusion_policy's image U-Net recipe: betas (0.95, 0.999), eps 1e-8 and
     # weight_decay 1e-6; cosine learning-rate decay after a 500-step linear warm-up.
     weight_decay: float = 1e-6

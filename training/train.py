@@ -216,11 +216,64 @@ def _distributed() -> tuple[int, int, int]:
     return dist.get_rank(), world, int(os.environ.get("LOCAL_RANK", "0"))
 
 
+@dataclass
+class _Run:
+    """Everything one training run steps: model, EMA, optimiser, schedule, data order, noise."""
+
+    config: RunConfig
+    device: torch.device
+    rank: int
+    world: int
+    data: _Data
+    model: UVTAPolicy
+    net: torch.nn.Module  # the model, or its DDP wrapper
+    ema: EMA
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    sampler: BalancedSampler
+    loader: DataLoader
+    noise_gen: torch.Generator
+    state: RunState
+    total_steps: int
+    epoch: int = 0
+    step: int = 0
+
+
 def train(options: TrainOptions) -> TrainResult:
     """Run (or resume) one co-training run; returns its last losses and held-out error."""
     rank, world, local_rank = _distributed()
     config = model_config_for(options.config, options.ablation)
-    tc = config.train
+    device = _pick_device(options, local_rank)
+    torch.manual_seed(config.train.seed)
+    data = prepare_data(options, config, rank)
+    say = options.say if rank == 0 else (lambda _m: None)
+    _describe(data, config, options, say)
+    run = _build(config, data, device, rank, world)
+    if options.resume:
+        run.epoch, run.step, path = resume_run(options.out, data.manifest, run.state)
+        say(f"resumed from {path} (epoch {run.epoch}, step {run.step})")
+    if rank == 0:
+        _write_dataset(options.out, data)
+    last: dict[str, float] = {}
+    heldout: ActionError | None = None
+    policy_dir: Path | None = None
+    history: list[dict[str, Any]] = []
+    clock = (time.monotonic(), run.step)
+    for epoch in range(run.epoch, config.train.epochs):
+        last = _train_epoch(run, epoch, options, say, clock)
+        done = epoch + 1
+        if done % config.train.checkpoint_every == 0 or done == config.train.epochs:
+            if rank == 0:
+                heldout, policy_dir = _checkpoint(run, options, done, last, history, say)
+            if world > 1:
+                dist.barrier()
+    if world > 1:
+        dist.destroy_process_group()
+    return TrainResult(config.train.epochs, run.step, last, heldout, policy_dir, history)
+
+
+def _pick_device(options: TrainOptions, local_rank: int) -> torch.device:
+    """The asked-for device, else this rank's GPU, else the CPU."""
     if options.device:
         device = torch.device(options.device)
     elif torch.cuda.is_available():
@@ -229,118 +282,110 @@ def train(options: TrainOptions) -> TrainResult:
         device = torch.device("cpu")
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    torch.manual_seed(tc.seed)
-    data = prepare_data(options, config, rank)
-    say = options.say if rank == 0 else (lambda _m: None)
-    _describe(data, config, options, say)
+    return device
 
+
+def _build(config: RunConfig, data: _Data, device: torch.device, rank: int, world: int) -> _Run:
+    """Model, EMA, AdamW, the balanced sampler and loader, the warm-up + cosine schedule."""
+    tc = config.train
     model = UVTAPolicy(config.model).to(device)
-    ema = EMA(
-        model,
-        tc.ema_power,
-        tc.ema_inv_gamma,
-        tc.ema_min_decay,
-        tc.ema_max_decay,
-        tc.ema_update_after_step,
-    )
-    optimizer = torch.optim.AdamW(
-        model.parameters(),
-        lr=tc.lr,
-        betas=tuple(tc.adam_betas),
-        eps=tc.adam_eps,
-        weight_decay=tc.weight_decay,
-    )
+    ema = EMA(model, tc.ema_power, tc.ema_inv_gamma, tc.ema_min_decay, tc.ema_max_decay,
+              tc.ema_update_after_step)  # fmt: skip
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, betas=tuple(tc.adam_betas),
+                                  eps=tc.adam_eps, weight_decay=tc.weight_decay)  # fmt: skip
     sampler = BalancedSampler(data.train.embodiment_of, seed=tc.seed, rank=rank, world_size=world)
-    per_rank = max(1, tc.batch_size // world)
     workers = min(tc.num_workers, os.cpu_count() or 1)  # more than cores only slows loading
     loader = DataLoader(
         data.train,
-        batch_size=per_rank,
+        batch_size=max(1, tc.batch_size // world),
         sampler=sampler,
         collate_fn=collate_batch,
         num_workers=workers,
         persistent_workers=workers > 0,
         pin_memory=device.type == "cuda",
     )
-    steps_per_epoch = len(loader)
-    total_steps = tc.epochs * steps_per_epoch
+    total_steps = tc.epochs * len(loader)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, _lr_lambda(min(tc.lr_warmup_steps, max(1, total_steps // 10)), total_steps)
     )
     noise_gen = torch.Generator(device=device).manual_seed(tc.seed * 1000 + rank)
     state = RunState(model, ema, optimizer, scheduler, noise_gen)
-    start_epoch, step = 0, 0
-    if options.resume:
-        start_epoch, step, path = resume_run(options.out, data.manifest, state)
-        say(f"resumed from {path} (epoch {start_epoch}, step {step})")
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
+    return _Run(config, device, rank, world, data, model, net, ema, optimizer, scheduler,
+                sampler, loader, noise_gen, state, total_steps)  # fmt: skip
+
+
+def _write_dataset(out: Path, data: _Data) -> None:
+    """RUN/dataset/: the normalisation statistics and the episode manifest of this run."""
+    (out / "dataset").mkdir(parents=True, exist_ok=True)
+    (out / "dataset" / "normalizer.json").write_text(json.dumps(data.normalizer.to_dict()))
+    (out / "dataset" / "manifest.json").write_text(json.dumps(data.manifest, indent=1))
+
+
+def _train_epoch(
+    run: _Run, epoch: int, options: TrainOptions, say: Callable, clock: tuple[float, int]
+) -> dict[str, float]:
+    """One pass over the loader; returns the last step's loss parts."""
+    tc = run.config.train
     autocast = (
-        torch.autocast(device.type, dtype=torch.bfloat16)
-        if tc.use_bf16(device.type)
+        torch.autocast(run.device.type, dtype=torch.bfloat16)
+        if tc.use_bf16(run.device.type)
         else nullcontext()
     )
-    history: list[dict[str, Any]] = []
-    log_path = options.out / "train_log.jsonl"
-    if rank == 0:
-        options.out.mkdir(parents=True, exist_ok=True)
-        (options.out / "dataset").mkdir(exist_ok=True)
-        (options.out / "dataset" / "normalizer.json").write_text(
-            json.dumps(data.normalizer.to_dict())
-        )
-        (options.out / "dataset" / "manifest.json").write_text(json.dumps(data.manifest, indent=1))
+    run.sampler.set_epoch(epoch)
+    run.model.train()
     last: dict[str, float] = {}
-    heldout: ActionError | None = None
-    policy_dir: Path | None = None
-    t_start, steps_at_start = time.monotonic(), step
-    for epoch in range(start_epoch, tc.epochs):
-        sampler.set_epoch(epoch)
-        model.train()
-        for batch in loader:
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            with autocast:
-                parts = net(batch, generator=noise_gen)
-            parts["loss"].backward()
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            ema.update(model)
-            step += 1
-            last = {k: float(v.detach()) for k, v in parts.items()}
-            if rank == 0 and (step % options.log_every == 0 or step == total_steps):
-                rate = (step - steps_at_start) * tc.batch_size / (time.monotonic() - t_start)
-                eta = (total_steps - step) * tc.batch_size / max(rate, 1e-9)
-                say(
-                    f"epoch {epoch + 1}/{tc.epochs} step {step}/{total_steps} "
-                    f"loss {last['loss']:.4f} (wrist {last['wrist']:.4f} hand {last['hand']:.4f}"
-                    f" tactile {last['tactile']:.4f}) {rate:.0f} samples/s "
-                    f"ETA {_duration(eta)}"
-                )
-                _log(log_path, {"epoch": epoch + 1, "step": step, **last, "samples_per_s": rate})
-        done = epoch + 1
-        if done % tc.checkpoint_every == 0 or done == tc.epochs:
-            if rank == 0:
-                heldout = _evaluate(ema.model, data, options, device, done, say)
-                row = {
-                    "epoch": done,
-                    "step": step,
-                    **last,
-                    **({"heldout": heldout.as_dict()} if heldout else {}),
-                }
-                history.append(row)
-                _log(log_path, row)
-                ckpt, policy_dir = save_run(
-                    options.out, config, data.normalizer, data.manifest, state, done, step
-                )
-                say(f"saved {ckpt} and the EMA policy {policy_dir}")
-            if world > 1:
-                dist.barrier()
-    if world > 1:
-        dist.destroy_process_group()
-    return TrainResult(tc.epochs, step, last, heldout, policy_dir, history)
+    for batch in run.loader:
+        batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+        with autocast:
+            parts = run.net(batch, generator=run.noise_gen)
+        parts["loss"].backward()
+        run.optimizer.step()
+        run.scheduler.step()
+        run.optimizer.zero_grad(set_to_none=True)
+        run.ema.update(run.model)
+        run.step += 1
+        last = {k: float(v.detach()) for k, v in parts.items()}
+        if run.rank == 0 and (run.step % options.log_every == 0 or run.step == run.total_steps):
+            _progress(run, epoch, last, options, say, clock)
+    return last
+
+
+def _progress(
+    run: _Run, epoch: int, last: dict[str, float], options: TrainOptions, say: Callable,
+    clock: tuple[float, int],
+) -> None:  # fmt: skip
+    tc, (t_start, steps_at_start) = run.config.train, clock
+    rate = (run.step - steps_at_start) * tc.batch_size / (time.monotonic() - t_start)
+    eta = (run.total_steps - run.step) * tc.batch_size / max(rate, 1e-9)
+    say(
+        f"epoch {epoch + 1}/{tc.epochs} step {run.step}/{run.total_steps} "
+        f"loss {last['loss']:.4f} (wrist {last['wrist']:.4f} hand {last['hand']:.4f}"
+        f" tactile {last['tactile']:.4f}) {rate:.0f} samples/s "
+        f"ETA {_duration(eta)}"
+    )
+    _log(options.out / "train_log.jsonl",
+         {"epoch": epoch + 1, "step": run.step, **last, "samples_per_s": rate})  # fmt: skip
+
+
+def _checkpoint(
+    run: _Run, options: TrainOptions, done: int, last: dict[str, float],
+    history: list[dict[str, Any]], say: Callable,
+) -> tuple[ActionError | None, Path]:  # fmt: skip
+    """Score the EMA policy on the held-out episodes, log it, save checkpoint and policy."""
+    heldout = _evaluate(run.ema.model, run.data, options, run.device, done, say)
+    row = {"epoch": done, "step": run.step, **last,
+           **({"heldout": heldout.as_dict()} if heldout else {})}  # fmt: skip
+    history.append(row)
+    _log(options.out / "train_log.jsonl", row)
+    ckpt, policy_dir = save_run(options.out, run.config, run.data.normalizer, run.data.manifest,
+                                run.state, done, run.step)  # fmt: skip
+    say(f"saved {ckpt} and the EMA policy {policy_dir}")
+    return heldout, policy_dir
 
 
 def _describe(data: _Data, config: RunConfig, options: TrainOptions, say: Callable) -> None:

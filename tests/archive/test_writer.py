@@ -127,3 +127,20 @@ def test_repair_of_a_file_cut_anywhere_keeps_a_gap_free_prefix(tmp_path: Path, f
     seqs = [r[3].seq for r in read_all(cut)]
     assert seqs == list(range(len(seqs)))
     assert report.messages == len(seqs) > 0
+
+
+def test_the_mcap_floor_in_pyproject_has_the_writer_api_we_call() -> None:
+    """The writer flushes chunks through `Writer.flush`, which mcap gained in 1.5.0; an older
+    mcap admitted by pyproject would fail on the first episode."""
+    import re
+
+    import mcap
+    from mcap.writer import Writer
+    from packaging.version import Version
+
+    from uvta.tomlsection import tomllib
+
+    deps = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    (spec,) = [d for d in deps["project"]["dependencies"] if re.match(r"mcap\s*>=", d)]
+    assert Version(spec.split(">=")[1].strip()) >= Version("1.5.0"), spec
+    assert callable(getattr(Writer, "flush", None)), mcap.__file__

@@ -127,14 +127,15 @@ class Tap(Device):
         self.device_clock = inner.device_clock
         self.seqs: list[int] = []
 
-    def start(self, sink: SampleSink) -> None:
+    def _open(self, sink: SampleSink) -> list:
         def tap(sample: Sample) -> None:
             self.seqs.append(sample.seq)
             sink(sample)
 
         self.inner.start(tap)
+        return []  # the inner driver runs its own loops
 
-    def stop(self) -> None:
+    def _close(self) -> None:
         self.inner.stop()
 
     def health(self) -> Health:
@@ -506,8 +507,9 @@ class Backlog(Device):
         self.sink: SampleSink | None = None
         self.done = threading.Event()
 
-    def start(self, sink: SampleSink) -> None:
+    def _open(self, sink: SampleSink) -> list:
         self.sink = sink
+        return []
 
     def flood(self) -> None:
         def run() -> None:
@@ -517,9 +519,6 @@ class Backlog(Device):
             self.done.set()
 
         threading.Thread(target=run, daemon=True).start()
-
-    def stop(self) -> None:
-        pass
 
 
 def record_backlog(path: Path, n: int, wait_s: float) -> tuple[EpisodeSummary, int, float]:

@@ -43,26 +43,20 @@ class _Spinner(Device):
 
     def __init__(self) -> None:
         super().__init__("spin")
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.closed = 0
 
-    def start(self, sink) -> None:
+    def _open(self, sink):
         def run() -> None:
-            self._register_thread()
             n = 0
-            while not self._stop.is_set():
+            while not self._stop_event.is_set():
                 n += 1
                 if n % 1000 == 0:
                     sink(Sample(self.stream, n, None, time.monotonic_ns(), n))
-            self._unregister_thread()
 
-        self._thread = threading.Thread(target=run, daemon=True)
-        self._thread.start()
+        return [("spin", run)]
 
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread:
-            self._thread.join()
+    def _close(self) -> None:
+        self.closed += 1
 
 
 def test_cpu_time_of_driver_threads_is_counted_and_kept_after_exit() -> None:
@@ -76,6 +70,19 @@ def test_cpu_time_of_driver_threads_is_counted_and_kept_after_exit() -> None:
     assert got, "the spinner delivered nothing"
     assert running > 0.05  # it spun for 0.3 s; even on a contended core some ticks land
     assert after >= running  # time of an exited thread is kept
+    assert dev.closed == 1 and dev.health().state == "stopped"
+
+
+def test_lifecycle_refuses_a_second_start_and_stops_twice_safely() -> None:
+    dev = _Spinner()
+    dev.start(lambda s: None)
+    with pytest.raises(RuntimeError, match="already started"):
+        dev.start(lambda s: None)
+    dev.stop()
+    dev.stop()
+    assert not any(t.name == "spin" and t.is_alive() for t in threading.enumerate())
+    dev.start(lambda s: None)  # a stopped device starts again
+    dev.stop()
 
 
 def test_thread_cpu_of_a_vanished_thread_is_zero() -> None:

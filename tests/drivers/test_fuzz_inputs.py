@@ -89,7 +89,7 @@ def test_fsr_driver_delivers_every_frame_amid_garbage_and_survives(board: PtyBoa
         assert wait_for(lambda: set(sent) <= set(board.seqs), 5.0), (sent, board.seqs[-10:])
     else:
         time.sleep(0.02)
-    assert board.driver._thread is not None and board.driver._thread.is_alive()
+    assert board.driver._loops.alive
     assert board.driver.health().state == "running"
 
 
@@ -182,7 +182,7 @@ def test_exo_driver_threads_survive_any_frames_on_the_bus(exo_bus, frames) -> No
     for f in frames:
         bus.send(f)
     time.sleep(0.02)
-    assert all(t.is_alive() for t in driver._threads)
+    assert driver._loops.alive
     assert driver.health().state in ("running", "degraded")
 
 
