@@ -65,6 +65,7 @@ class RigSession:
             builder = MessageBuilder(np.eye(4), np.eye(4))  # uncalibrated: raw frames
         else:
             builder = MessageBuilder(calibration.wrist_T_tracker, calibration.wrist_T_camera)
+        _apply_exo_calibration(self.devices, calibration, self.rig_description)
         retargeter = None
         if retarget and any(d.stream == "exo" for d in self.devices):
             from uvta.capture.retarget import OnlineRetargeter
@@ -189,8 +190,40 @@ def _exo(s: ExoSection) -> Device:
             rate_hz=s.rate_hz,
             send_sync=s.send_sync,
             calibration=cal,
+            calibration_source=f"exo TOML {s.calibration}" if s.calibration else "none",
         )
     )
+
+
+def _apply_exo_calibration(
+    devices: list[Device], calibration: RigCalibration | None, description: dict[str, Any]
+) -> None:
+    """Read the exo through the rig calibration's exo section (what `uvta-calibrate exo`
+    wrote), and say in the rig description, stored in every episode, which calibration the
+    exo angles went through."""
+    from uvta.drivers.exo import ExoDriver
+    from uvta.drivers.exo_codec import ExoCalibration
+
+    exo = next((d for d in devices if isinstance(d, ExoDriver)), None)
+    if exo is None:
+        return
+    section = calibration.sections.get("exo") if calibration is not None else None
+    if section is not None:
+        cal_id = calibration.calibration_id  # type: ignore[union-attr]
+        where = f"rig calibration {cal_id}, section exo"
+        cal = ExoCalibration.from_section(section, where)
+        old, old_source = exo.config.calibration, exo.config.calibration_source
+        same = np.array_equal(old.zero, cal.zero) and np.array_equal(old.direction, cal.direction)
+        if old_source != "none" and not same:
+            raise DeviceError(
+                "exo", "calibration",
+                f"the rig file's {old_source} and the rig calibration's exo section differ",
+                "remove [exo] calibration from the rig file: the rig calibration "
+                "(uvta-calibrate exo) is the one source",
+            )  # fmt: skip
+        date = section.get("date", "")
+        exo.use_calibration(cal, f"{where}" + (f" ({date})" if date else ""))
+    description["exo_calibration"] = exo.config.calibration_source
 
 
 def _camera(s: CameraSection) -> Device:

@@ -49,6 +49,8 @@ class ExoConfig:
     pdo_timeout_s: float = 0.05  # a node this far behind the others has lost the period
     stall_s: float = 1.0  # the whole bus quiet this long: the pending periods are lost
     calibration: ExoCalibration = field(default_factory=ExoCalibration)
+    # Where `calibration` came from, as episodes name it; "none" reads raw encoder angles.
+    calibration_source: str = "none"
     stream: str = "exo"
     # Passed to the python-can bus, e.g. slcan: {"tty_baudrate": 115200, "sleep_after_open": 0.1}
     # (python-can waits 2 s after opening a serial adapter unless told otherwise).
@@ -109,6 +111,13 @@ class ExoDriver(Device):
         self._stats: collections.Counter[str] = collections.Counter()
         self._last_error = ""
         self._last_error_ns = 0
+
+    def use_calibration(self, calibration: ExoCalibration, source: str) -> None:
+        """Read angles through `calibration` (named `source` in episodes) from the next start."""
+        if self._threads:
+            raise RuntimeError("ExoDriver: set the calibration before start()")
+        self.config.calibration = calibration
+        self.config.calibration_source = source
 
     def start(self, sink: SampleSink) -> None:
         """Open the bus and deliver one `ExoReading` sample per answered SYNC period."""

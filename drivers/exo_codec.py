@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,6 +152,11 @@ class ExoCalibration:
             ) from None
         except tomllib.TOMLDecodeError as e:
             raise DeviceError("exo", where, f"not valid TOML: {e}", "fix the syntax") from None
+        return cls.from_section(doc, where)
+
+    @classmethod
+    def from_section(cls, doc: Mapping[str, Any], where: str) -> ExoCalibration:
+        """The calibration in a parsed TOML file or a rig calibration's `exo` section."""
         joints = doc.get("joints")
         if joints is not None and tuple(joints) != _joint_names():
             raise DeviceError(

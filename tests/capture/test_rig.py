@@ -1,7 +1,10 @@
 """The rig file: typed sections, missing sections disable devices, errors name key and line."""
 
+import json
+import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -86,3 +89,87 @@ def test_arbitrary_text_only_ever_gives_a_rig_or_a_rig_file_error(text: str) -> 
         parse_rig(text)
     except RigFileError as e:
         assert "\n" not in str(e).strip() or "TOML" in str(e)
+
+
+# --- the rig calibration's exo section, applied where capture reads the exoskeleton ---------
+
+
+def _exo_rig(tmp_path: Path, name: str, extra: str = "") -> tuple[Path, str]:
+    channel = f"uvta-exo-{name}-{os.getpid()}"
+    rig = tmp_path / f"{name}.toml"
+    rig.write_text(f'[exo]\ninterface = "virtual"\nchannel = "{channel}"\nrate_hz = 100\n{extra}')
+    return rig, channel
+
+
+def _record(tmp_path: Path, name: str, calibration: Path | None, extra: str = "") -> int:
+    from uvta.capture.cli import main
+    from uvta.sim.exo_emulator import EmulatorConfig, EncoderNodes
+
+    rig, channel = _exo_rig(tmp_path, name, extra)
+    nodes = EncoderNodes.on_virtual(channel, EmulatorConfig(seed=3)).start()
+    argv = ["--task", "exo_cal", "--rig", str(rig), "--out", str(tmp_path / name)]
+    argv += ["--episodes", "1", "--duration", "0.6", "--warmup", "0"]
+    if calibration is not None:
+        argv += ["--calibration", str(calibration)]
+    try:
+        return main(argv)
+    finally:
+        nodes.stop()
+
+
+def _exo_messages(root: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    from uvta.archive.reader import open_episode
+
+    (path,) = root.rglob("*.mcap")
+    ep = open_episode(path)
+    msgs = [m.message for m in ep.messages(["/exo/encoders"])]
+    angles = np.array([list(m.angles) for m in msgs])
+    counts = np.array([list(m.counts) for m in msgs])
+    return angles, counts, json.loads(ep.session["rig"])
+
+
+def _calibration_file(tmp_path: Path, zero: np.ndarray, direction: np.ndarray) -> Path:
+    """A rig calibration as `uvta-calibrate exo` and `extrinsics` write it."""
+    from uvta.calibration.exo import ExoResult
+
+    from uvta.rig_calibration import update_section
+
+    res = ExoResult(zero, direction, np.zeros((2, 22)), ["flat", "fist"], np.ones(22, bool))
+    path = tmp_path / "rig-calibration.json"
+    update_section(path, "exo", res.to_dict(), "test poses", {"wrist_T_tracker": np.eye(4)})
+    update_section(path, "extrinsics", {}, "test", {"wrist_T_camera": np.eye(4)})
+    return path
+
+
+def test_capture_applies_the_rig_calibrations_exo_section(tmp_path: Path) -> None:
+    zero, direction = np.zeros(22), np.ones(22)
+    zero[5], zero[21], direction[7] = 0.3, -1.2, -1.0  # index_MCP_FE, little_DIP, index_PIP
+    cal = _calibration_file(tmp_path, zero, direction)
+    assert _record(tmp_path, "raw", None) == 0
+    assert _record(tmp_path, "cal", cal) == 0
+
+    def raw(counts: np.ndarray) -> np.ndarray:  # the document's formula, typed here
+        a = counts * (2 * np.pi / 16384)
+        return np.where(a > np.pi, a - 2 * np.pi, a)
+
+    angles, counts, rig = _exo_messages(tmp_path / "raw")
+    assert len(angles) > 20 and rig["exo_calibration"] == "none"
+    np.testing.assert_allclose(angles, raw(counts), atol=1e-12)
+    angles, counts, rig = _exo_messages(tmp_path / "cal")
+    assert len(angles) > 20
+    np.testing.assert_allclose(angles, direction * (raw(counts) - zero), atol=1e-12)
+    cal_id = json.loads(cal.read_text())["calibration_id"]
+    assert rig["exo_calibration"].startswith(f"rig calibration {cal_id}, section exo")
+
+
+def test_a_differing_exo_toml_beside_the_rig_calibration_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uvta.drivers.exo_codec import ExoCalibration
+
+    cal = _calibration_file(tmp_path, np.full(22, 0.1), np.ones(22))
+    toml = tmp_path / "exo.toml"
+    ExoCalibration().dump(toml)
+    assert _record(tmp_path, "both", cal, f'calibration = "{toml}"\n') == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "exo TOML" in err and "remove [exo] calibration" in err
