@@ -68,6 +68,9 @@ class TrackersSection:
     reference_serial: str = ""
     wrist_serial: str = ""
     replay_file: str = ""  # for backend = "replay"
+    # libsurvive's own options, passed through, e.g. ["--v", "100"] or its simulator
+    survive_args: list[str] = field(default_factory=list)
+    survive_path: str = ""  # folder holding pysurvive (a `pip install --target` folder)
     latency_us: int = 0
 
 
@@ -108,6 +111,9 @@ def _line_of(text: str, section: str, key: str | None) -> int:
 
 
 def _type_ok(value: Any, annotation: Any) -> bool:
+    if get_origin(annotation) is list:
+        (item,) = get_args(annotation)
+        return isinstance(value, list) and all(_type_ok(v, item) for v in value)
     if get_origin(annotation) in (Union, types.UnionType):
         return any(_type_ok(value, a) for a in get_args(annotation))
     if annotation is float:
@@ -118,6 +124,8 @@ def _type_ok(value: Any, annotation: Any) -> bool:
 
 
 def _type_name(annotation: Any) -> str:
+    if get_origin(annotation) is list:
+        return "a list of strings" if get_args(annotation) == (str,) else "a list"
     if get_origin(annotation) in (Union, types.UnionType):
         return " or ".join(_type_name(a) for a in get_args(annotation))
     return {int: "an integer", float: "a number", str: "a string", bool: "true/false"}.get(

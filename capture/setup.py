@@ -259,5 +259,7 @@ def _trackers(s: TrackersSection) -> Device:
         roles={s.reference_serial: "reference", s.wrist_serial: "wrist"},
         backend=s.backend,
         replay_path=s.replay_file or None,
+        survive_args=list(s.survive_args),
+        survive_path=s.survive_path or None,
     )
     return open_tracker_source(config)

@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.connection import wait as wait_ready
+from pathlib import Path
 from typing import Any
 
 from uvta.drivers.base import DeviceError, SampleSink, monotonic_ns
@@ -157,10 +158,33 @@ def _text(raw: bytes | str | None) -> str:
     return raw.decode("utf-8", "replace") if isinstance(raw, bytes) else str(raw)
 
 
+#: Lighthouse poses and calibration state for libsurvive's simulator (its built-in two).
+SIM_LIGHTHOUSES = Path(__file__).with_name("survive_sim_lighthouses.json")
+
+
+def check_survive_args(args: list[str]) -> None:
+    """Refuse arguments that crash libsurvive 1.01 at start (segfaults, not errors)."""
+    for flag in ("--help", "-h", "--version"):
+        if flag in args:
+            raise ChildError(
+                "survive args", f"libsurvive crashes on {flag} inside pysurvive",
+                f"remove {flag}; run libsurvive's own survive-cli for its help",
+            )  # fmt: skip
+    if "--simulator" in args and not {"--init-configfile", "--configfile", "-c"} & set(args):
+        # driver_simulator overwrites the lighthouse records, solver state included, when
+        # the config has none, and the first OOTX then dereferences NULL.
+        raise ChildError(
+            "survive args", "libsurvive's simulator crashes without lighthouses in its config",
+            f"add --init-configfile {SIM_LIGHTHOUSES} --configfile /dev/null",
+        )  # fmt: skip
+
+
 def run_survive(link: ChildLink, options: dict[str, Any]) -> None:
     """Stream libsurvive poses of every tracked object (lighthouses excluded) to the parent."""
+    args = [str(a) for a in options.get("args", [])]
+    check_survive_args(args)
     ps = _import_pysurvive()
-    ctx = ps.SimpleContext(["uvta-tracker", *options.get("args", [])])
+    ctx = ps.SimpleContext(["uvta-tracker", *args])
     if not ctx.ptr:
         raise ChildError(
             "survive args",

@@ -173,3 +173,18 @@ def test_a_differing_exo_toml_beside_the_rig_calibration_is_one_line(
     assert _record(tmp_path, "both", cal, f'calibration = "{toml}"\n') == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "exo TOML" in err and "remove [exo] calibration" in err
+
+
+def test_survive_args_are_a_list_of_strings_passed_to_the_tracker_backend() -> None:
+    from uvta.capture.setup import _trackers
+
+    text = EXAMPLE + 'survive_args = ["--simulator", "--v", "100"]\nsurvive_path = "pkg"\n'
+    rig = parse_rig(text, "rig.toml")
+    assert rig.trackers.survive_args == ["--simulator", "--v", "100"]
+    source = _trackers(rig.trackers)
+    assert source.config.survive_args == ["--simulator", "--v", "100"]
+    assert source.config.survive_path == "pkg"
+    bad = EXAMPLE + 'survive_args = ["--v", 100]\n'
+    line = r"rig.toml:18: \[trackers\] survive_args = .* must be a list of strings"
+    with pytest.raises(RigFileError, match=line):
+        parse_rig(bad, "rig.toml")

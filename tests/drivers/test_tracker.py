@@ -316,20 +316,11 @@ def test_factory_picks_backend(tmp_path: Path):
         open_tracker_source(TrackerConfig(dict(ROLES), backend="replay"))
 
 
-def _pysurvive_dir() -> str | None:
-    d = os.environ.get("UVTA_PYSURVIVE_DIR")
-    return d if d and (Path(d) / "pysurvive" / "__init__.py").exists() else None
-
-
-@pytest.mark.skipif(
-    _pysurvive_dir() is None,
-    reason="set UVTA_PYSURVIVE_DIR to a `pip install --target` folder holding pysurvive",
-)
-def test_real_libsurvive_context_starts_and_stops(tmp_path: Path):
+def test_real_libsurvive_context_starts_and_stops(tmp_path: Path, pysurvive_dir: str):
     cfg = TrackerConfig(
         dict(ROLES),
         survive_args=["--configfile", str(tmp_path / "config.json")],
-        survive_path=_pysurvive_dir(),
+        survive_path=pysurvive_dir or None,
         tracking_loss_timeout_s=5.0,
     )
     src = SurviveTrackerSource(cfg)
