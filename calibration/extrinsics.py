@@ -88,6 +88,7 @@ class HandEyeResult:
     cross_checks: dict[str, dict[str, float]] = field(default_factory=dict)
     rejected: list[dict[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    board_scale: float = 1.0  # tracker metres per board metre (1 when --square is right)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
@@ -105,6 +106,7 @@ class HandEyeResult:
             "views_used": len(self.views),
             "views": self.views,
             "cross_checks": self.cross_checks,
+            "board_scale": self.board_scale,
             "rejected": self.rejected,
             "warnings": self.warnings,
         }
@@ -225,6 +227,27 @@ def _refine(
     return X0 @ _exp(sol.x[:6]), Z0 @ _exp(sol.x[6:12])
 
 
+def board_scale(views: list[HandEyeView], R_X: np.ndarray) -> float:
+    """Tracker metres per board metre, from the views' relative motions.
+
+    For views i, j the wrist moves by C = A_j^-1 A_i (tracker, metres) while the camera moves
+    by D = B_j B_i^-1 (board, in units of the given square size); C X = X D. With X's
+    rotation known (the scale does not change it), the translation part
+    (R_C - I) t_X - s R_X t_D = -t_C is linear in t_X and the scale s, which is 1 when the
+    board's square size is right.
+    """
+    A = np.array([v.reference_T_tracker for v in views])
+    B = np.array([v.camera_T_board for v in views])
+    i, j = np.triu_indices(len(views), 1)
+    C = np.linalg.inv(A[j]) @ A[i]
+    D = B[j] @ np.linalg.inv(B[i])
+    M = np.zeros((len(i), 3, 4))
+    M[:, :, :3] = C[:, :3, :3] - np.eye(3)
+    M[:, :, 3] = -np.einsum("ij,nj->ni", R_X, D[:, :3, 3])
+    sol = np.linalg.lstsq(M.reshape(-1, 4), -C[:, :3, 3].reshape(-1), rcond=None)[0]
+    return float(sol[3])
+
+
 def _rotation_spread(views: list[HandEyeView]) -> float:
     """Smallest spread (deg) of the wrist's orientation about any axis: 0 for one-axis motion."""
     R = Rotation.from_matrix([v.reference_T_tracker[:3, :3] for v in views])
@@ -246,6 +269,7 @@ class HandEyeConfig:
     outlier_floor_mm: float = 3.0  # ... and this: dropped once
     cross_check_deg: float = 0.5  # warn when OpenCV's methods disagree more than this
     cross_check_mm: float = 5.0
+    max_scale_error: float = 0.02  # warn when board and tracker disagree on scale by more
 
 
 def solve_hand_eye(
@@ -303,6 +327,15 @@ def solve_hand_eye(
         for n, c in result.cross_checks.items()
         if c["rotation_deg"] > cfg.cross_check_deg or c["translation_mm"] > cfg.cross_check_mm
     ]
+    result.board_scale = scale = board_scale(views, X[:3, :3])
+    if abs(scale - 1.0) > cfg.max_scale_error:
+        result.warnings.append(
+            f"the board's scale and the tracker's metric motion disagree by "
+            f"{100 * (scale - 1):+.1f}%: the camera moved {scale:.3f} times as far by the "
+            f"trackers as by the board, so the translation is off by as much. Is --square "
+            f"(and --marker) right? The motion says the squares are {scale:.3f} times the "
+            "given size"
+        )
     if len(far) > len(checks) // 2:
         result.warnings.append(
             f"OpenCV's closed-form solutions disagree with the refined one ({', '.join(far)}): "

@@ -1,6 +1,7 @@
 """uvta-calibrate extrinsics: hand-eye from a simulated calibration episode, and its parts."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ def chain(
         ]
     )
     assert rc == 0
-    return {"rig": rig, "out": json.loads(out.read_text()), "truth": truth}
+    return {"rig": rig, "out": json.loads(out.read_text()), "truth": truth, "episode": episode}
 
 
 def test_hand_eye_within_0_1_deg_and_1_mm(chain: dict) -> None:
@@ -170,3 +171,34 @@ def test_wrist_turned_about_one_axis_only_is_refused() -> None:
     lens = np.array([[150.0, 0, 320], [0, 150.0, 240], [0, 0, 1]])
     with pytest.raises(CalibrationError, match="about one axis only"):
         solve_hand_eye(views, lens, np.zeros(4))
+
+
+def test_right_square_size_agrees_with_the_trackers_scale(chain: dict) -> None:
+    out = chain["out"]
+    assert abs(out["board_scale"] - 1.0) < 0.005, out["board_scale"]
+    assert not any("scale" in w for w in out["warnings"])
+
+
+def test_wrong_square_size_is_told_by_the_trackers_metric_motion(
+    chain: dict, robot_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A 3% too large --square scales every board translation, and the hand-eye with it."""
+    from uvta.calibration.charuco import BoardSpec
+
+    path, _ = chain["episode"]
+    rig, out = tmp_path / "rig.json", tmp_path / "extrinsics.json"
+    rig.write_bytes(chain["rig"].read_bytes())  # the intrinsics, made with the right board
+    square, marker = BoardSpec().square * 1.03, BoardSpec().marker * 1.03
+    argv = ["--rig-calibration", str(rig), "extrinsics", "--episode", str(path)]
+    argv += ["--robot-camera-to-ee", str(robot_file), "--out", str(out), "--force"]
+    capsys.readouterr()
+    assert main([*argv, "--square", str(square), "--marker", str(marker)]) == 0
+    got = json.loads(out.read_text())
+    assert got["board_scale"] == pytest.approx(1 / 1.03, abs=0.005)
+    err = capsys.readouterr().err
+    assert re.search(
+        r"WARNING: the board's scale and the tracker's metric motion disagree by "
+        r"-(2\.[5-9]|3\.[0-3])%",
+        err,
+    ), err
+    assert "--square" in err and len(err.strip().splitlines()) == 1
