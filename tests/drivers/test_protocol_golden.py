@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import threading
 import time
 from pathlib import Path
 
@@ -244,12 +245,12 @@ def test_driver_counts_each_deviation_as_documented(board) -> None:
 
 def test_driver_takes_a_board_faster_than_its_set_rate(board) -> None:
     b, drv, samples = board
-    n = 3000  # 3 s of samples at the set 1 kHz, written in a few ms
+    n = 4000  # 4 s of samples at the set 1 kHz, written in a few ms
     wire = b"".join(_ref_sample(k, 5_000 + 1000 * k, COUNTS) for k in range(n))
     t0 = time.monotonic()
     b.write(wire)
-    _wait(lambda: len(samples) == n)
-    assert time.monotonic() - t0 < 3.0  # far faster than 1 kHz: nothing throttles
+    _wait(lambda: len(samples) == n, timeout_s=10.0)
+    assert time.monotonic() - t0 < 3.5  # faster than 1 kHz: nothing throttles
     assert [s.seq for s in samples] == list(range(n))
     assert samples[-1].device_time_ns == (5_000 + 1000 * (n - 1)) * 1000
     assert drv.health().dropped == 0 and drv.health().crc_errors == 0
@@ -323,3 +324,54 @@ def test_tpdos_with_a_bad_counter_are_dropped() -> None:
     assert asm.stats["bad_counters"] == 2
     ok = asm.on_pdo(6, hexbytes("01 BC 0A C0 0F 00 00 00"), 3)
     assert [s.seq for s in ok] == [0]
+
+
+def test_exo_driver_on_a_bus_of_literal_nodes() -> None:
+    """The real driver on a virtual bus whose nodes answer with the document's bytes, one of
+    them deviating: a 7-byte TPDO, a doubled answer, and a node left pre-operational."""
+    import can
+    from uvta.drivers.exo import ExoConfig, ExoDriver
+
+    channel = f"uvta-golden-{os.getpid()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    seen: list[int] = []
+    stop = threading.Event()
+
+    def nodes() -> None:
+        while not stop.is_set():
+            m = bus.recv(0.05)
+            if m is None or m.arbitration_id != 0x080:
+                continue
+            c = m.data[0]
+            seen.append(c)
+            if c == 1:  # the driver is listening now: heartbeats, node 3 pre-operational
+                for node, state in ((1, "05"), (2, "05"), (3, "7F"), (4, "05"), (5, "05")):
+                    bus.send(can.Message(arbitration_id=0x700 + node, data=hexbytes(state)))
+                bus.send(can.Message(arbitration_id=0x706, data=hexbytes("85")))  # toggle bit
+            for node in (1, 2, 3, 4, 5):
+                bus.send(can.Message(arbitration_id=0x180 + node, data=bytes((c,)) + X4[1][1:]))
+            bus.send(can.Message(arbitration_id=0x186, data=bytes((c,)) + X5[1][1:]))
+            if c == 3:
+                bus.send(can.Message(arbitration_id=0x182, data=bytes((c,)) + X4[1][1:7]))
+                bus.send(can.Message(arbitration_id=0x181, data=bytes((c,)) + X4[1][1:]))
+
+    got: list = []
+    drv = ExoDriver(ExoConfig(interface="virtual", channel=channel, rate_hz=100.0))
+    worker = threading.Thread(target=nodes, daemon=True)
+    worker.start()
+    drv.start(got.append)
+    try:
+        _wait(lambda: len(got) >= 20)
+        h = drv.health()
+    finally:
+        drv.stop()
+        stop.set()
+        worker.join(2.0)
+        bus.shutdown()
+    assert seen[:5] == [1, 2, 3, 4, 5]  # the SYNC counter starts at 1
+    assert [s.payload.sync_counter for s in got[:5]] == [1, 2, 3, 4, 5]
+    assert all(s.payload.counts[20:].tolist() == [0x0ABC, 0x3F00] for s in got)
+    assert all(s.payload.counts[:20].tolist() == [0x2000] * 20 for s in got)
+    assert h.extra["bad_pdos"] == 1 and h.extra["duplicate_pdos"] == 1
+    assert "node 3 (index_DIP..middle_PIP) reports NMT state pre-operational" in h.message
+    assert [s.seq for s in got] == list(range(len(got)))  # the deviations cost no sample
