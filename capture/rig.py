@@ -61,6 +61,9 @@ class TrackersSection:
     reference_serial: str = ""
     wrist_serial: str = ""
     replay_file: str = ""  # for backend = "replay"
+    # libsurvive's own options, passed through, e.g. ["--v", "100"] or its simulator
+    survive_args: list[str] = field(default_factory=list)
+    survive_path: str = ""  # folder holding pysurvive (a `pip install --target` folder)
     latency_us: int = 0
 
 

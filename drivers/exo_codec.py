@@ -10,7 +10,7 @@ Sharpa order.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -140,6 +140,11 @@ class ExoCalibration:
         doc, _ = read_toml(
             Path(path), lambda why: DeviceError("exo", where, why, "give the exo calibration TOML")
         )
+        return cls.from_section(doc, where)
+
+    @classmethod
+    def from_section(cls, doc: Mapping[str, Any], where: str) -> ExoCalibration:
+        """The calibration in a parsed TOML file or a rig calibration's `exo` section."""
         joints = doc.get("joints")
         if joints is not None and tuple(joints) != _joint_names():
             raise DeviceError(
