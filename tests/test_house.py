@@ -101,3 +101,18 @@ def test_one_module_reads_mcap():
 def test_nothing_generic_installed_at_the_top_level():
     assert set(FOLDERS) <= {p for p in FOLDERS if p == "uvta" or p.startswith("uvta.")}
     assert not (ROOT / "tools" / "__init__.py").exists()  # benchmarks are scripts, not a package
+
+
+def test_the_project_cites_only_its_own_documents():
+    """A user's clone has no design notes or shared folder beside it: the code, the docs and
+    the benchmarks point at docs/ and README instead."""
+    roots = [*FOLDERS.values(), "docs", "tools"]
+    files = [p for r in roots for p in (ROOT / r).rglob("*")
+             if p.suffix in (".py", ".md", ".toml", ".json") and p.is_file()]  # fmt: skip
+    files.append(ROOT / "README.md")
+    bad = [
+        str(p.relative_to(ROOT))
+        for p in files
+        if any(w in p.read_text(errors="replace") for w in ("DESIGN.md", "shared/reference"))
+    ]
+    assert not bad, bad
