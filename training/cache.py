@@ -2,11 +2,11 @@
 
 Decoding JPEG and resampling every epoch is what makes video datasets slow to train from, so
 each episode is turned once into fixed-size arrays (frames as S x S uint8 RGB, touch, joints,
-action chunks and masks) in `<cache>/<content hash>-<settings hash>/`. The key is the
-archive's content hash (a changed archive is processed again) and a hash of everything the
-processing depends on (frame settings, image size, VTPM layout, this format's version).
-Hashing a large archive costs a full read, so each file's digest is remembered with its
-size and modification time and recomputed only when those change.
+wrist pose, action chunks and masks) in `<cache>/<content hash>-<settings hash>/`. The key
+is the archive's content hash (a changed archive is processed again) and a hash of
+everything the processing depends on (frame settings, image size, VTPM layout, this
+format's version). Hashing a large archive costs a full read, so each file's digest is
+remembered with its size and modification time and recomputed only when those change.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
 from uvta.archive.reader import ArchiveError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the measured wrist pose is kept (the LeRobot export's state)
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",
-          "tactile_mask", "image_offset_ns", "times_ns", "span")  # fmt: skip
+          "tactile_mask", "image_offset_ns", "times_ns", "span", "wrist")  # fmt: skip
 _HASH_INDEX = "digests.json"
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}  # fmt: skip
