@@ -59,6 +59,7 @@ class CachedEpisode:
     directory: Path
     meta: dict[str, Any]
     arrays: dict[str, np.ndarray]
+    archive: Path | None = None  # the file it was loaded for (meta["source"]: first seen)
 
     @property
     def embodiment(self) -> str:
@@ -198,7 +199,7 @@ class EpisodeCache:
                 raise
         meta = json.loads((d / "meta.json").read_text())
         arrays = {n: np.load(d / f"{n}.npy", mmap_mode="r") for n in ARRAYS}
-        return CachedEpisode(d, meta, arrays)
+        return CachedEpisode(d, meta, arrays, archive)
 
     def _process(self, archive: Path, target: Path) -> None:
         if self._vtpm is None:

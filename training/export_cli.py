@@ -113,7 +113,7 @@ def _name(source: Path, roots: list[Path]) -> str:
 
 
 def _archive_columns(ep: CachedEpisode, cache: EpisodeCache, roots: list[Path]) -> dict:
-    source = Path(ep.meta["source"])
+    source = (ep.archive or Path(ep.meta["source"])).resolve()
     archive = open_episode(source)  # its metadata records only
     session, summary = archive.session, archive.summary
     cal = archive.calibration.get("calibration_id") or session.get("calibration_id") or ""
@@ -143,6 +143,12 @@ def export(args: argparse.Namespace) -> int:
                 "processing": cache.settings_hash, "embodiment_ids": EMBODIMENT_ID}  # fmt: skip
     if output_state(args.out) == "ours" and not replace:
         old = json.loads((args.out / EXPORT_FILE).read_text())
+        for key in ("fps", "image_size"):
+            if old.get(key) != settings[key]:
+                flag = "--" + key.replace("_", "-")
+                raise ExportError(f"--out {args.out} was exported with {flag} {old.get(key)}, "
+                                  f"not {settings[key]}; pass {flag} {old.get(key)}, or "
+                                  "--force to rebuild it")  # fmt: skip
         if old.get("processing") != cache.settings_hash:
             raise ExportError(f"--out {args.out} was exported with other processing settings "
                               "(frame rate, image size, VTPM layout or cache format); "

@@ -31,10 +31,9 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--all", action="store_true", help="decode every frame")
     args = p.parse_args()
+    import lerobot
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    import lerobot
 
     info = json.loads((args.dataset / "meta" / "info.json").read_text())
     t0 = time.monotonic()
@@ -52,7 +51,7 @@ def main() -> int:
         print(f"  batch[{key!r}]: {shown}" + (f" {value.dtype}" if torch.is_tensor(value) else ""))
     key = "observation.images.wrist"
     img = batch[key]
-    assert img.dtype == torch.float32 and 0.0 <= float(img.min()) and float(img.max()) <= 1.0
+    assert img.dtype == torch.float32 and float(img.min()) >= 0.0 and float(img.max()) <= 1.0
     assert tuple(img.shape[1:]) == (3, *info["features"][key]["shape"][:2])
     fps = ds.fps
     chunked = LeRobotDataset("local/uvta", root=args.dataset, video_backend=args.backend,
