@@ -163,7 +163,10 @@ def export(args: argparse.Namespace) -> int:
         raise ExportError(str(e)) from None
     degraded = [c for c in columns if c["uvta/degraded"]]
     for c in degraded:
-        why = c["uvta/problems"] or "no reason recorded"
+        problems = [p for p in c["uvta/problems"].split(" | ") if p]
+        why = problems[0] if problems else "no reason recorded"
+        if len(problems) > 1:
+            why += f"; {len(problems) - 1} more in uvta/problems"
         if args.strict:
             raise ExportError(f"{c['uvta/archive']} is degraded ({why}) (--strict)")
         _say(f"warning: {c['uvta/archive']} is degraded ({why}); exported with uvta/degraded")

@@ -329,7 +329,8 @@ class DatasetWriter:
                 self._data = None
                 self._data_slot = _next_slot(*self._data_slot)
         for key, video in list(self._videos.items()):
-            if video.path.stat().st_size >= VIDEO_FILE_MB * 1e6:
+            # the muxer creates the file with its first packet (the encoder looks ahead)
+            if video.path.exists() and video.path.stat().st_size >= VIDEO_FILE_MB * 1e6:
                 video.close()
                 del self._videos[key]
                 self._video_slot[key] = _next_slot(*self._video_slot[key])
