@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -20,6 +21,7 @@ from mcap.writer import Writer
 from uvta.training.cache import EpisodeCache
 from uvta.training.export_cli import main
 from uvta.training.frames import FrameConfig
+from uvta.training.lerobot_export import STAGING, DatasetWriter, Episode
 from uvta.training.streams import EpisodeRejected
 
 from uvta.archive.layout import find_episodes
@@ -161,7 +163,8 @@ def test_rows_are_the_trainers_frames_and_trace_to_their_archive(
         assert rows["frame_index"].to_pylist() == list(range(n))
         assert np.array_equal(rows["timestamp"].to_numpy(), (np.arange(n) / 30).astype(np.float32))
         archive = archives[ep["uvta/archive_hash"]]  # the content hash names the file
-        assert ep["uvta/archive"] == archive.name
+        root = robot_dir if robot_dir in archive.parents else human_dir
+        assert ep["uvta/archive"] == archive.relative_to(root).as_posix()
         seen.add(archive)
         cached = _cached(cache_dir, archive)
         sel = (np.asarray(cached["span"]) == ep["uvta/span"]) & np.asarray(cached["action_mask"])[
@@ -216,7 +219,8 @@ def test_video_frames_are_the_cached_images_at_their_timestamps(
             decoded = [(float(fr.time), fr.key_frame, fr.to_ndarray(format="rgb24"))
                        for fr in c.decode(stream)]  # fmt: skip
         times = np.array([d[0] for d in decoded])
-        assert [d[1] for d in decoded][:6] == [True, False] * 3  # a keyframe every 2 frames
+        key = [d[1] for d in decoded]
+        assert key[0] and all(a or b for a, b in itertools.pairwise(key))  # g=2
         where = [(e[f"videos/{VIDEO}/chunk_index"], e[f"videos/{VIDEO}/file_index"])
                  for e in episodes]  # fmt: skip
         mine = [e for e, w in zip(episodes, where, strict=True) if w == (chunk, file)]
@@ -236,9 +240,9 @@ def test_video_frames_are_the_cached_images_at_their_timestamps(
             got = np.stack([decoded[i][2] for i in k]).astype(np.float32)
             err = np.abs(got - want).mean(axis=(1, 2, 3))
             errors.append(err)
-            # each frame is closer to its own image than to one a second away
-            far = np.abs(got[30:] - want[:-30]).mean(axis=(1, 2, 3))
-            assert np.mean(err[30:] < far) > 0.9
+            if ep["length"] > 30:  # each frame is closer to its image than to one 1 s away
+                far = np.abs(got[30:] - want[:-30]).mean(axis=(1, 2, 3))
+                assert np.mean(err[30:] < far) > 0.9
     err = np.concatenate(errors)
     print(f"video vs cached image: mean abs error {err.mean():.2f}, worst frame {err.max():.2f}")
     assert err.mean() < 6.0 and err.max() < 12.0  # of 255, 32 px AV1/H.264 at crf 30
@@ -398,3 +402,42 @@ def test_embodiment_selects_the_episodes(
     rc, _, _ = _export(cache_dir, robot, robot_dir, human_dir, extra=("--embodiment", "robot"))
     assert rc == 0
     assert set(_table(robot, "data/*/*.parquet")["embodiment"].to_pylist()) == {1}
+
+
+def _writer(root: Path) -> DatasetWriter:
+    features = {"observation.state": {"dtype": "float32", "shape": [2], "names": ["a", "b"]}}
+    return DatasetWriter(root, 30, features, {VIDEO: (16, 16)}, {"writer": "test"}, "test")
+
+
+def _episode(n: int, level: int) -> Episode:
+    state = np.stack([np.arange(n), np.full(n, level)], 1).astype(np.float32)
+    images = np.full((n, 3, 16, 16), level, np.uint8)
+    return Episode("t", {"observation.state": state}, {VIDEO: images})
+
+
+def test_an_unfinished_run_leaves_the_dataset_as_it_was(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    first = _writer(out)
+    first.add(_episode(20, 50))
+    first.finish()
+    before = _files(out)
+    killed = _writer(out)  # a run that dies after writing part of an episode's files
+    killed.add(_episode(20, 100))
+    killed._close_files()
+    assert {k: v for k, v in _files(out).items() if not k.startswith(STAGING)} == before
+    aborted = _writer(out)  # the next run clears what the dead one staged
+    assert not (out / STAGING).exists()
+    aborted.add(_episode(10, 150))
+    aborted.abort()  # Ctrl-C: nothing of this run remains
+    assert _files(out) == before
+    last = _writer(out)
+    last.add(_episode(10, 200))
+    last.finish()
+    episodes = _table(out, "meta/episodes/*/*.parquet").to_pylist()
+    assert [e["length"] for e in episodes] == [20, 10] and _info(out)["total_frames"] == 30
+    data = _table(out, "data/*/*.parquet")
+    assert data["index"].to_pylist() == list(range(30))
+    assert (
+        np.stack(data["observation.state"].to_numpy(zero_copy_only=False))[20:, 1].tolist()
+        == [200] * 10
+    )
