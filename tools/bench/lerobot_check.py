@@ -8,8 +8,10 @@ environment (it imports nothing from uvta):
 
 It opens the dataset offline, checks the totals against meta/info.json, iterates one
 shuffled DataLoader batch, asks for a 16-step action chunk and the previous frame through
-`delta_timestamps` at an episode's first frame (padding), and with --all decodes every
-frame (each video frame is matched to its timestamp within LeRobot's 1e-4 s tolerance).
+`delta_timestamps` at an episode's first frame (padding), with --all decodes every frame
+(each video frame is matched to its timestamp within LeRobot's 1e-4 s tolerance), and with
+--act-steps N trains a small ACT policy for N steps on CPU, normalised with the dataset's
+statistics (state, touch and the wrist image in, 16-step action chunks out).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ def main() -> int:
     p.add_argument("--backend", default="pyav", choices=["pyav", "torchcodec"])
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--all", action="store_true", help="decode every frame")
+    p.add_argument("--act-steps", type=int, default=0, metavar="N", help="ACT training steps")
     args = p.parse_args()
     import lerobot
     import torch
@@ -69,8 +72,36 @@ def main() -> int:
             it = ds[i]
             assert int(it["index"]) == i and it[key].shape == img.shape[1:]
         print(f"decoded all {len(ds)} frames in {time.monotonic() - t0:.1f} s")
+    if args.act_steps:
+        _train_act(args, ds.fps)
     print("OK")
     return 0
+
+
+def _train_act(args: argparse.Namespace, fps: int) -> None:
+    """A few optimiser steps of a small ACT on the dataset (proves the stats and chunks)."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    cfg = ACTConfig(device="cpu", chunk_size=16, n_action_steps=16, dim_model=64, n_heads=2,
+                    dim_feedforward=128, n_encoder_layers=1, n_decoder_layers=1,
+                    pretrained_backbone_weights=None, use_vae=False)  # fmt: skip
+    ds = LeRobotDataset("local/uvta", root=args.dataset, video_backend=args.backend,
+                        delta_timestamps={"action": [k / fps for k in range(16)]})  # fmt: skip
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    print("ACT inputs:", {k: tuple(v.shape) for k, v in cfg.input_features.items()})
+    opt = torch.optim.AdamW(policy.parameters(), 1e-4)
+    loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True)
+    for step, batch in zip(range(args.act_steps), loader, strict=False):
+        loss, _ = policy.forward(pre(batch))
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        print(f"  ACT step {step}: loss {loss.item():.4f}")
+        assert torch.isfinite(loss)
 
 
 if __name__ == "__main__":
