@@ -154,6 +154,8 @@ def export(args: argparse.Namespace) -> int:
                               "(frame rate, image size, VTPM layout or cache format); "
                               "--force rebuilds it")  # fmt: skip
     found = load_episodes(args.archives, cache, args.task, args.strict, args.workers, _say)
+    if found.other_task:
+        _say(f"{found.other_task} episode(s) of other tasks than {args.task!r} not exported")
     wanted = (HUMAN, ROBOT) if args.embodiment == "both" else (args.embodiment,)
     episodes = [e for e in found.episodes if e.embodiment in wanted]
     roots = [a.resolve() for a in args.archives]

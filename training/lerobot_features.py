@@ -82,7 +82,9 @@ def span_frames(ep: CachedEpisode) -> list[SpanFrames]:
             EMBODIMENT: np.full(len(idx), EMBODIMENT_ID[ep.embodiment], np.int64),
             CAPTURE_TIME: np.asarray(ep["times_ns"])[idx].astype(np.int64),
         }
-        out.append(SpanFrames(int(s), np.asarray(ep["images"][idx]), values))
+        assert idx[-1] - idx[0] + 1 == len(idx)  # a span's kept frames are consecutive
+        images = ep["images"][idx[0] : idx[-1] + 1]  # a view: read while encoding
+        out.append(SpanFrames(int(s), images, values))
     return out
 
 

@@ -40,14 +40,41 @@ def sample_count(n: int) -> int:
     return n if n < 100 else max(100, min(int(n**0.75), 10000))
 
 
-def image_stats(frames: np.ndarray) -> Stats:
-    """Per-channel statistics in [0, 1], shape (3, 1, 1), of (N, 3, H, W) uint8 frames."""
+def _hist_quantile(hist: np.ndarray, q: float) -> float:
+    """np.quantile's linear quantile of the values a 256-bin histogram counts."""
+    cum = np.cumsum(hist)
+    pos = q * (cum[-1] - 1)
+    lo = int(np.floor(pos))
+    a = np.searchsorted(cum, lo, side="right")
+    b = np.searchsorted(cum, min(lo + 1, cum[-1] - 1), side="right")
+    return float(a + (pos - lo) * (b - a))
+
+
+def image_stats(frames: np.ndarray, batch: int = 64) -> Stats:
+    """Per-channel statistics in [0, 1], shape (3, 1, 1), of (N, 3, H, W) uint8 frames.
+
+    Pixels are uint8, so a histogram per channel gives every statistic exactly without
+    holding the sampled pixels (a long episode samples over a thousand frames)."""
     n = len(frames)
     pick = np.round(np.linspace(0, n - 1, sample_count(n))).astype(int)
     step = max(frames.shape[2:]) // 150 if max(frames.shape[2:]) >= 300 else 1
-    sampled = np.asarray(frames[pick][:, :, ::step, ::step])
-    pixels = sampled.transpose(1, 0, 2, 3).reshape(3, -1).T / 255.0  # (pixels, 3)
-    out = {k: v.reshape(3, 1, 1) for k, v in feature_stats(pixels).items() if k != "count"}
+    hist = np.zeros((3, 256), np.int64)
+    for i in range(0, len(pick), batch):
+        part = np.asarray(frames[pick[i : i + batch]])[:, :, ::step, ::step]
+        for c in range(3):
+            hist[c] += np.bincount(part[:, c].reshape(-1), minlength=256)
+    v = np.arange(256, dtype=np.float64)
+    count = hist.sum(1)
+    mean = (hist * v).sum(1) / count
+    out: Stats = {
+        "min": np.array([np.flatnonzero(h)[0] for h in hist], np.float64),
+        "max": np.array([np.flatnonzero(h)[-1] for h in hist], np.float64),
+        "mean": mean,
+        "std": np.sqrt((hist * (v[None] - mean[:, None]) ** 2).sum(1) / count),
+    }
+    for q in QUANTILES:
+        out[_qkey(q)] = np.array([_hist_quantile(h, q) for h in hist])
+    out = {k: (x / 255.0).reshape(3, 1, 1) for k, x in out.items()}
     out["count"] = np.array([len(pick)], np.int64)
     return out
 

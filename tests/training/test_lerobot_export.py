@@ -22,6 +22,7 @@ from uvta.training.cache import EpisodeCache
 from uvta.training.export_cli import main
 from uvta.training.frames import FrameConfig
 from uvta.training.lerobot_export import STAGING, DatasetWriter, Episode
+from uvta.training.lerobot_stats import image_stats
 from uvta.training.streams import EpisodeRejected
 
 from uvta.archive.layout import find_episodes
@@ -441,3 +442,20 @@ def test_an_unfinished_run_leaves_the_dataset_as_it_was(tmp_path: Path) -> None:
         np.stack(data["observation.state"].to_numpy(zero_copy_only=False))[20:, 1].tolist()
         == [200] * 10
     )
+
+
+def test_image_statistics_are_numpys_over_lerobots_sample() -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (150, 3, 8, 10), dtype=np.uint8)
+    frames[:, 2] //= 4  # channels differ
+    stats = image_stats(frames, batch=7)
+    # LeRobot samples 100 evenly spaced frames of a 150-frame episode
+    pick = np.round(np.linspace(0, 149, 100)).astype(int)
+    pixels = frames[pick].transpose(1, 0, 2, 3).reshape(3, -1) / 255.0
+    assert stats["count"].tolist() == [100]
+    for key, want in (("min", pixels.min(1)), ("max", pixels.max(1)), ("mean", pixels.mean(1)),
+                      ("std", pixels.std(1)), ("q01", np.quantile(pixels, 0.01, axis=1)),
+                      ("q50", np.quantile(pixels, 0.5, axis=1)),
+                      ("q99", np.quantile(pixels, 0.99, axis=1))):  # fmt: skip
+        assert stats[key].shape == (3, 1, 1)
+        assert np.allclose(stats[key].reshape(3), want, atol=1e-12), key
