@@ -14,8 +14,8 @@ from uvta.training.frames import FrameConfig
 from uvta.training.lerobot_export import (
     EXPORT_FILE,
     DatasetWriter,
-    Episode,
     ExportError,
+    LeRobotEpisode,
     output_state,
     pick_codec,
 )
@@ -28,6 +28,7 @@ from uvta.version import software_version
 
 ROBOT_TYPE = "sharpa_wave"  # both embodiments act through the Sharpa Wave hand's joints
 HASH = "uvta/archive_hash"
+LONGEST_S = 2048  # float32(j / fps) drifts past LeRobot's 1e-4 s tolerance from here on
 
 
 def _positive(text: str) -> int:
@@ -131,6 +132,16 @@ def _archive_columns(ep: CachedEpisode, cache: EpisodeCache, roots: list[Path]) 
     }
 
 
+def _add_archive(writer: DatasetWriter, ep: CachedEpisode, cols: dict, task: str, fps: int) -> None:
+    """Each span of one processed archive as a LeRobot episode."""
+    for span in span_frames(ep):
+        if len(span.images) >= LONGEST_S * fps:
+            _say(f"warning: {cols['uvta/archive']} span {span.span} lasts over {LONGEST_S} s: "
+                 "LeRobot's float32 timestamps miss its later frames")  # fmt: skip
+        extra = {**cols, "uvta/span": span.span}
+        writer.add(LeRobotEpisode(task, span.values, {VIDEO_KEY: span.images}, extra))
+
+
 def export(args: argparse.Namespace) -> int:
     """Run one `uvta-export lerobot`; raises ExportError / DatasetError for the user."""
     replace = _check_out(args)
@@ -196,10 +207,7 @@ def export(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         for n, (ep, cols) in enumerate(todo, 1):
-            for span in span_frames(ep):
-                video = {VIDEO_KEY: span.images}
-                extra = {**cols, "uvta/span": span.span}
-                writer.add(Episode(args.prompt or args.task, span.values, video, extra))
+            _add_archive(writer, ep, cols, args.prompt or args.task, args.fps)
             if n == len(todo) or n % max(1, len(todo) // 20) == 0:
                 rate = n / max(time.monotonic() - t0, 1e-9)
                 _say(f"  exported {n}/{len(todo)} archives ({writer.frames - frames0} frames, "

@@ -61,7 +61,7 @@ def pick_codec() -> str:
 
 
 @dataclass
-class Episode:
+class LeRobotEpisode:
     """One episode to add: per-frame values, video frames and episode metadata columns."""
 
     task: str
@@ -276,7 +276,7 @@ class DatasetWriter:
         c, f = self._video_slot[key]
         return VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f)
 
-    def add(self, ep: Episode) -> None:
+    def add(self, ep: LeRobotEpisode) -> None:
         """Append one episode (its rows, its video frames, its statistics)."""
         n, e = ep.length, self.episodes
         if ep.task not in self.tasks:
@@ -409,5 +409,13 @@ class DatasetWriter:
         }
 
 
-__all__ = ["CODEBASE_VERSION", "EXPORT_FILE", "DatasetWriter", "Episode", "ExportError",
-           "output_state", "pick_codec", "video_info"]  # fmt: skip
+__all__ = [
+    "CODEBASE_VERSION",
+    "EXPORT_FILE",
+    "DatasetWriter",
+    "ExportError",
+    "LeRobotEpisode",
+    "output_state",
+    "pick_codec",
+    "video_info",
+]  # fmt: skip

@@ -21,7 +21,7 @@ from mcap.writer import Writer
 from uvta.training.cache import EpisodeCache
 from uvta.training.export_cli import main
 from uvta.training.frames import FrameConfig
-from uvta.training.lerobot_export import STAGING, DatasetWriter, Episode
+from uvta.training.lerobot_export import STAGING, DatasetWriter, LeRobotEpisode
 from uvta.training.lerobot_stats import image_stats
 from uvta.training.streams import EpisodeRejected
 
@@ -410,10 +410,10 @@ def _writer(root: Path) -> DatasetWriter:
     return DatasetWriter(root, 30, features, {VIDEO: (16, 16)}, {"writer": "test"}, "test")
 
 
-def _episode(n: int, level: int) -> Episode:
+def _episode(n: int, level: int) -> LeRobotEpisode:
     state = np.stack([np.arange(n), np.full(n, level)], 1).astype(np.float32)
     images = np.full((n, 3, 16, 16), level, np.uint8)
-    return Episode("t", {"observation.state": state}, {VIDEO: images})
+    return LeRobotEpisode("t", {"observation.state": state}, {VIDEO: images})
 
 
 def test_an_unfinished_run_leaves_the_dataset_as_it_was(tmp_path: Path) -> None:
