@@ -88,8 +88,9 @@ def _check_out(args: argparse.Namespace) -> bool:
     """Whether the dataset at --out is replaced (else created or appended to)."""
     out = args.out
     state = output_state(out)
-    if state == "file":
-        raise ExportError(f"--out {out} is a file; give a folder for the dataset")
+    existing = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if state == "file" or not existing.is_dir():
+        raise ExportError(f"--out {out}: {existing} is a file; give a folder for the dataset")
     if state == "other":
         raise ExportError(f"--out {out} is a folder that holds no LeRobot dataset; give a new "
                           "or empty folder (--force does not delete it)")  # fmt: skip
@@ -196,8 +197,10 @@ def export(args: argparse.Namespace) -> int:
     todo = [(e, c) for e, c in zip(episodes, columns, strict=True) if c[HASH] not in have]
     if not todo:
         if writer.episodes == 0:
-            raise ExportError(f"no usable {args.embodiment} episodes of task {args.task!r} "
-                              f"under {' '.join(map(str, args.archives))}")  # fmt: skip
+            which = "" if args.embodiment == "both" else f"{args.embodiment} "
+            where = " ".join(map(str, args.archives))
+            raise ExportError(f"no usable {which}episodes of task {args.task!r} under "
+                              f"{where}; see the warnings above")  # fmt: skip
         print(f"nothing new: {args.out} holds all {len(episodes)} usable archive(s) "
               f"({writer.episodes} episodes, {writer.frames} frames)")  # fmt: skip
         return 0
