@@ -187,7 +187,7 @@ def export(args: argparse.Namespace) -> int:
     writer = DatasetWriter(
         args.out,
         args.fps,
-        {**numeric_features(vtpm), VIDEO_KEY: {"dtype": "video"}},
+        numeric_features(vtpm),
         {VIDEO_KEY: (args.image_size, args.image_size)},
         settings,
         ROBOT_TYPE,

@@ -185,7 +185,10 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 class DatasetWriter:
-    """Adds episodes to a LeRobot dataset at `root`, new (or `replace`d) or existing."""
+    """Adds episodes to a LeRobot dataset at `root`, new (or `replace`d) or existing.
+
+    `features` are the numeric per-frame features (LeRobot feature dicts); `video_shapes`
+    names the video features and their frame height and width."""
 
     def __init__(
         self,
@@ -200,7 +203,8 @@ class DatasetWriter:
         self.root, self.fps, self.robot_type = Path(root), fps, robot_type
         self.video_shapes, self.settings, self.replace = video_shapes, settings, replace
         self.codec = pick_codec()
-        self.features = {**features, **DEFAULT_FEATURES}
+        videos = {k: {"dtype": "video"} for k in video_shapes}  # filled in by _info
+        self.features = {**features, **videos, **DEFAULT_FEATURES}
         self.numeric = [k for k, ft in self.features.items() if ft["dtype"] != "video"]
         self.schema = pa.schema(
             [(k, _arrow_type(self.features[k])) for k in self.numeric],

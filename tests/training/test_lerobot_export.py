@@ -436,6 +436,11 @@ def test_an_unfinished_run_leaves_the_dataset_as_it_was(tmp_path: Path) -> None:
     last.finish()
     episodes = _table(out, "meta/episodes/*/*.parquet").to_pylist()
     assert [e["length"] for e in episodes] == [20, 10] and _info(out)["total_frames"] == 30
+    assert list(_info(out)["features"]) == ["observation.state", VIDEO, "timestamp",
+                                            "frame_index", "episode_index", "index",
+                                            "task_index"]  # fmt: skip
+    mean = json.loads((out / "meta" / "stats.json").read_text())[VIDEO]["mean"]
+    assert np.allclose(np.asarray(mean).reshape(3), (20 * 50 + 10 * 200) / 30 / 255)
     data = _table(out, "data/*/*.parquet")
     assert data["index"].to_pylist() == list(range(30))
     assert (
