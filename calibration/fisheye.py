@@ -35,8 +35,9 @@ def rays(pixels: np.ndarray, K: np.ndarray, D: np.ndarray, theta_max: float = 1.
     x = (px[..., 0] - K[0, 2]) / K[0, 0]
     y = (px[..., 1] - K[1, 2]) / K[1, 1]
     rd = np.hypot(x, y)
-    theta = np.array(rd, copy=True)
-    for _ in range(12):  # Newton on distort_theta(theta) = rd; converges from theta = rd
+    theta = np.array(rd, copy=True)  # exact for an equidistant lens (D = 0)
+    # Newton on distort_theta(theta) = rd; converges from theta = rd
+    for _ in range(12 if np.any(np.ravel(D)[:4]) else 0):
         t2 = theta * theta
         k1, k2, k3, k4 = (float(d) for d in np.ravel(D)[:4])
         f = distort_theta(theta, D) - rd
@@ -64,89 +65,36 @@ def refine(
     D: np.ndarray,
     rvecs: list[np.ndarray],
     tvecs: list[np.ndarray],
-    robust_px: float | None = 1.0,
+    weights: np.ndarray | None = None,
     fix_intrinsics: bool = False,
     max_iterations: int = 100,
 ) -> tuple[float, np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray]]:
     """Least-squares refinement of fx, fy, cx, cy, D and every view's pose (pixel residuals).
 
-    The cost of `cv2.fisheye.calibrate` (corners beyond `robust_px` down-weighted; None:
-    plain least squares) with this module's projection: OpenCV's goes through x/z and so
-    folds points beyond 90 degrees off the axis, which this lens sees, back into the image.
-    With `fix_intrinsics` only the poses move (PnP). Returns (rms px, K, D, rvecs, tvecs).
+    The cost of `cv2.fisheye.calibrate` with this module's projection: OpenCV's goes through
+    x/z and so folds points beyond 90 degrees off the axis, which this lens sees, back into
+    the image. `weights` (one per corner, stacked view by view) scale each corner's error;
+    with `fix_intrinsics` only the poses move (PnP). Returns (rms px, K, D, rvecs, tvecs),
+    the rms over the corners of nonzero weight.
     """
-    from scipy.optimize import least_squares
+    from uvta.calibration import bundle
 
-    n = len(object_points)
-    view = np.concatenate([np.full(len(o), i) for i, o in enumerate(object_points)])
-    obj = np.concatenate([np.asarray(o, float).reshape(-1, 3) for o in object_points])
-    img = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in image_points]).ravel()
-    row_view = np.repeat(view, 2)
-    intr0 = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ravel(D)[:4]]
-    poses0 = np.concatenate(
-        [np.r_[np.ravel(r), np.ravel(t)] for r, t in zip(rvecs, tvecs, strict=True)]
-    )
-    m = 0 if fix_intrinsics else 8
-
-    def split(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        intr = intr0 if fix_intrinsics else x[:8]
-        k = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
-        return k, intr[4:8], x[m:].reshape(n, 6)
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        k, d, poses = split(x)
-        cam = _rotate(poses[view, :3], obj) + poses[view, 3:]
-        return project(cam, k, d).ravel() - img
-
-    def jacobian(x: np.ndarray) -> np.ndarray:
-        # Central differences; a view's residuals depend on its own pose only, so one
-        # evaluation moves the same pose component of every view at once.
-        jac = np.zeros((len(img), len(x)))
-        for c in range(m):
-            h = 1e-6 * max(1.0, abs(x[c]))
-            e = np.zeros_like(x)
-            e[c] = h
-            jac[:, c] = (residuals(x + e) - residuals(x - e)) / (2 * h)
-        rows = np.arange(len(img))
-        for j in range(6):
-            h = 1e-7
-            e = np.zeros_like(x)
-            e[m + j :: 6] = h
-            jac[rows, m + 6 * row_view + j] = (residuals(x + e) - residuals(x - e)) / (2 * h)
-        return jac
-
-    # Levenberg-Marquardt (MINPACK, no threaded LAPACK: dense SVDs in scipy's trf crawl on a
-    # busy machine), made robust by reweighting: Huber weights per corner, twice.
-    x = poses0 if fix_intrinsics else np.r_[intr0, poses0]
-    sw = np.ones(len(img))
-    for _ in range(1 if robust_px is None else 3):
-        w = sw
-        sol = least_squares(
-            lambda x, w=w: residuals(x) * w,
-            x,
-            jac=lambda x, w=w: jacobian(x) * w[:, None],
-            method="lm",
-            xtol=1e-10,
-            ftol=1e-12,
-            max_nfev=max_iterations,
-        )
-        x = sol.x
-        if robust_px is not None:
-            err = np.linalg.norm(residuals(x).reshape(-1, 2), axis=1)
-            sw = np.repeat(np.sqrt(np.minimum(1.0, robust_px / np.maximum(err, 1e-12))), 2)
-    k, d, poses = split(x)
-    rms = float(np.sqrt(np.mean(residuals(x).reshape(-1, 2) ** 2) * 2))
-    return rms, k, d.copy(), list(poses[:, :3]), list(poses[:, 3:])
+    b = bundle.Bundle.of(object_points, image_points)
+    intr = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ravel(D)[:4]].astype(float)
+    start = bundle.State(intr, bundle.rotation_matrices(np.array(rvecs)), np.array(tvecs, float))
+    st, _ = bundle.solve(b, start, weights, fix_intrinsics, max_iterations)
+    err = bundle.residuals(b, st)
+    used = np.ones(len(err), bool) if weights is None else np.asarray(weights) > 0
+    rms = float(np.sqrt(np.mean(np.sum(err[used] ** 2, axis=1)))) if used.any() else np.nan
+    k = np.array([[st.intr[0], 0.0, st.intr[2]], [0.0, st.intr[1], st.intr[3]], [0, 0, 1.0]])
+    return rms, k, st.intr[4:].copy(), list(bundle.rotation_vectors(st.R)), list(st.t)
 
 
-def solve_pnp(
+def planar_poses(
     object_points: list[np.ndarray], image_points: list[np.ndarray], K: np.ndarray, D: np.ndarray
-) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-    """camera_T_target poses (rvecs, tvecs) of planar targets in several views, and each rms.
-
-    Each view starts from OpenCV's planar PnP (IPPE) on the rays of its points less than 80
-    degrees off the axis; one joint `refine` of all poses then uses every point.
-    """
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Rough camera_T_target poses: OpenCV's planar PnP (IPPE) on the rays of each view's
+    points less than 80 degrees off the axis (identity 0.3 m ahead where that fails)."""
     import cv2
 
     rvecs, tvecs = [], []
@@ -161,10 +109,22 @@ def solve_pnp(
             ok = ok and bool(np.isfinite(r).all() and np.isfinite(t).all())
         rvecs.append(np.ravel(r) if ok else np.zeros(3))
         tvecs.append(np.ravel(t) if ok else np.array([0.0, 0.0, 0.3]))
-    if not rvecs:
+    return rvecs, tvecs
+
+
+def solve_pnp(
+    object_points: list[np.ndarray], image_points: list[np.ndarray], K: np.ndarray, D: np.ndarray
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """camera_T_target poses (rvecs, tvecs) of planar targets in several views, and each rms.
+
+    Each view starts from `planar_poses`; one joint `refine` of all poses (intrinsics fixed)
+    then minimises the pixel errors of every point.
+    """
+    if not object_points:
         return [], [], np.zeros(0)
+    rvecs, tvecs = planar_poses(object_points, image_points, K, D)
     _, _, _, rvecs, tvecs = refine(
-        object_points, image_points, K, D, rvecs, tvecs, robust_px=None, fix_intrinsics=True
+        object_points, image_points, K, D, rvecs, tvecs, fix_intrinsics=True
     )
     rms = []
     for o, p, r, t in zip(object_points, image_points, rvecs, tvecs, strict=True):

@@ -1,11 +1,14 @@
-"""Fisheye intrinsics (Kannala-Brandt: K and 4 coefficients) from ChArUco views.
+"""Fisheye intrinsics (Kannala-Brandt: K and 4 coefficients) from views of a planar board.
 
-`cv2.fisheye.calibrate` starts from the intrinsic guess it is given (its own initialisation
-fails on some inputs), so a rough K goes in with CALIB_USE_INTRINSIC_GUESS: the focal length
-under which an ideal equidistant lens fits the views best (a 1-D search over per-view PnP).
-OpenCV's result is then refined with a projection that also holds beyond 90 degrees off the
-axis (`uvta.calibration.fisheye.refine`), or, when OpenCV gives up on such points, the refinement
-starts from the guess. Views that fit far worse than the rest are dropped once.
+Several starts compete: `cv2.fisheye.calibrate` from a rough focal length (its own
+initialisation fails on some inputs), and that focal length times 0.85, 1 and 1.18 with no
+distortion (the rough guess assumes an ideal equidistant lens and can be off by 15% for a
+real one). Each start is fitted robustly at the data's own noise scale
+(`uvta.calibration.robust_fit`), with a projection that also holds beyond 90 degrees off
+the axis; the tightest fit wins and a plain least-squares solve on its inlier corners
+finishes it. OpenCV's result is kept whenever it fits those corners better. Views that fit
+far worse than the rest are dropped once. A k-fold held-out error says whether the result
+generalises (`uvta.calibration.holdout`).
 """
 
 from __future__ import annotations
@@ -15,10 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
-from uvta.calibration import fisheye
+from uvta.calibration import bundle, fisheye
 from uvta.calibration.charuco import Detection
+from uvta.calibration.holdout import HeldOut, held_out_error
+from uvta.calibration.lens_search import best_fit, camera_matrix
+from uvta.calibration.robust_fit import Fit
 
 from uvta.rig_calibration import CalibrationError
 
@@ -33,13 +38,23 @@ CELL_NAMES = (
 class IntrinsicsConfig:
     """Acceptance thresholds and solver settings."""
 
-    max_rms_px: float = 1.0  # refuse a result that fits worse (unless forced)
+    max_rms_px: float | None = None  # refuse a worse fit (unless forced); None: default_max_rms
     min_views: int = 6
     outlier_factor: float = 3.0  # drop views whose rms exceeds this times the median
     outlier_floor_px: float = 0.5  # ... and this
     focal_guess_px: float | None = None  # None: search the focal length that fits views best
     min_cell_share: float = 0.02  # of all corners, per 3x3 cell, before coverage is poor
     max_iterations: int = 100
+    folds: int = 4  # k of the k-fold held-out error (0: none)
+
+
+def default_max_rms(size: tuple[int, int]) -> float:
+    """The default rms limit: 1 px per 1000 px of image diagonal, at least 1 px.
+
+    Corner noise grows with resolution (a 1920x1208 fisheye fits 1.3 px where a 640x480
+    one fits 0.3), so a fixed limit refuses good high-resolution results.
+    """
+    return max(1.0, float(np.hypot(*size)) / 1000.0)
 
 
 @dataclass
@@ -49,12 +64,17 @@ class IntrinsicsResult:
     K: np.ndarray
     D: np.ndarray
     image_size: tuple[int, int]  # (width, height)
-    rms_px: float
-    per_view: list[dict[str, Any]]  # {"view", "rms_px", "corners"} of each used view
+    rms_px: float  # plain least squares on the inlier corners
+    per_view: list[dict[str, Any]]  # {"view", "rms_px", "corners", "dropped"} of each used view
     rejected: list[dict[str, str]]  # {"view", "reason"} of each view left out
     coverage: np.ndarray  # (3, 3) corners per image cell, row-major from the top-left
     warnings: list[str] = field(default_factory=list)
     solver: str = ""
+    robust_rms_px: float = float("nan")  # all corners, at the down-weighted solution
+    robust_sigma_px: float = float("nan")  # the noise scale the down-weighting used
+    corners_dropped: int = 0
+    held_out: HeldOut | None = None
+    opencv: dict[str, Any] = field(default_factory=dict)
 
     @property
     def views_used(self) -> int:
@@ -69,107 +89,43 @@ class IntrinsicsResult:
             "D": self.D.reshape(-1).tolist(),
             "image_size": list(self.image_size),
             "rms_px": self.rms_px,
+            "robust_rms_px": self.robust_rms_px,
+            "robust_sigma_px": self.robust_sigma_px,
+            "corners_dropped": self.corners_dropped,
+            "held_out": None if self.held_out is None else self.held_out.to_dict(),
             "views_used": self.views_used,
             "per_view": self.per_view,
             "rejected": self.rejected,
             "coverage_corners_3x3": self.coverage.astype(int).tolist(),
             "warnings": self.warnings,
             "solver": self.solver,
+            "opencv": self.opencv,
         }
 
 
-def _solve(
-    views: list[Detection], size: tuple[int, int], f0: float, iterations: int
-) -> tuple[float, np.ndarray, np.ndarray, list, list]:
-    obj = [v.object_points.reshape(-1, 1, 3).astype(np.float64) for v in views]
-    img = [v.image_points.reshape(-1, 1, 2).astype(np.float64) for v in views]
-    K0 = np.array([[f0, 0.0, size[0] / 2.0], [0.0, f0, size[1] / 2.0], [0.0, 0.0, 1.0]])
-    flags = (
-        cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
-        | cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC
-        | cv2.fisheye.CALIB_FIX_SKEW
+def _per_view_rms(views: list[Detection], fit: Fit) -> np.ndarray:
+    """rms of each view's inlier corners."""
+    b = bundle.Bundle.of([v.object_points for v in views], [v.image_points for v in views])
+    sq = np.sum(bundle.residuals(b, fit.state) ** 2, axis=1) * fit.inliers
+    n = np.bincount(b.view, weights=fit.inliers.astype(float), minlength=len(views))
+    return np.sqrt(np.bincount(b.view, weights=sq, minlength=len(views)) / np.maximum(n, 1))
+
+
+def _search(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConfig) -> Any:
+    found = best_fit(
+        [v.object_points for v in views],
+        [v.image_points for v in views],
+        size,
+        cfg.focal_guess_px,
+        cfg.max_iterations,
     )
-    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, iterations, 1e-12)
-    rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
-        obj, img, size, K0, np.zeros((4, 1)), flags=flags, criteria=criteria
-    )
-    return float(rms), K, D.reshape(4), list(rvecs), list(tvecs)
-
-
-def _per_view_rms(
-    views: list[Detection], K: np.ndarray, D: np.ndarray, rvecs: list, tvecs: list
-) -> np.ndarray:
-    out = []
-    for v, r, t in zip(views, rvecs, tvecs, strict=True):
-        R, _ = cv2.Rodrigues(r)
-        cam = v.object_points @ R.T + np.ravel(t)
-        px = fisheye.project(cam, K, D)
-        out.append(float(np.sqrt(np.mean(np.sum((px - v.image_points) ** 2, axis=1)))))
-    return np.array(out)
-
-
-def focal_guess(views: list[Detection], size: tuple[int, int]) -> float:
-    """A rough focal length (px): the equidistant lens (D = 0) under which views fit best."""
-
-    def misfit(f: float) -> float:
-        K0 = np.array([[f, 0.0, size[0] / 2.0], [0.0, f, size[1] / 2.0], [0.0, 0.0, 1.0]])
-        errs = []
-        for v in views[:: max(1, len(views) // 8)]:  # a few views pin a rough focal length
-            obj = v.object_points.reshape(-1, 1, 3)
-            ok, r, t = cv2.fisheye.solvePnP(obj, v.image_points.reshape(-1, 1, 2), K0, np.zeros(4))
-            if not ok:
-                continue
-            px, _ = cv2.fisheye.projectPoints(obj, r, t, K0, np.zeros(4))
-            errs.append(np.sqrt(np.mean(np.sum((px.reshape(-1, 2) - v.image_points) ** 2, 1))))
-        return float(np.median(errs)) if errs else np.inf
-
-    coarse = size[0] / np.pi * np.geomspace(0.35, 3.0, 15)
-    best = coarse[int(np.argmin([misfit(f) for f in coarse]))]
-    fine = best * np.geomspace(0.9, 1.1, 7)
-    return float(fine[int(np.argmin([misfit(f) for f in fine]))])
-
-
-def _pnp(views: list[Detection], K: np.ndarray, D: np.ndarray) -> tuple[list, list]:
-    """Every view's pose under K, D (OpenCV folds points beyond 90 degrees; this does not)."""
-    rvecs, tvecs, _ = fisheye.solve_pnp(
-        [v.object_points for v in views], [v.image_points for v in views], K, D
-    )
-    return rvecs, tvecs
-
-
-def _best_solve(
-    views: list[Detection], size: tuple[int, int], config: IntrinsicsConfig
-) -> tuple[float, np.ndarray, np.ndarray, list, list, str]:
-    """cv2.fisheye.calibrate from the focal guess, then a joint refinement of its result.
-
-    OpenCV re-initialises every view's pose by undistorting its points at each iteration and
-    stops when a point near 90 degrees off the axis cannot be undistorted; the refinement
-    then starts from the guess instead. Returns (rms, K, D, rvecs, tvecs, how).
-    """
-    f0 = config.focal_guess_px or focal_guess(views, size)
-    K, D = np.array([[f0, 0.0, size[0] / 2.0], [0.0, f0, size[1] / 2.0], [0.0, 0.0, 1.0]]), None
-    try:
-        _, K_cv, D_cv, _, _ = _solve(views, size, f0, config.max_iterations)
-        if np.all(np.isfinite(K_cv)) and abs(K_cv[0, 0] / f0 - 1) < 0.15:  # the guess is ~5% off
-            K, D, how = K_cv, D_cv, "cv2.fisheye.calibrate, refined"
-        else:
-            fx = K_cv[0, 0]
-            how = f"refined from the focal guess (cv2.fisheye.calibrate diverged to fx {fx:.0f})"
-    except cv2.error as e:
-        problem = str(e).strip().splitlines()[-1].strip("> ")
-        how = f"refined from the focal guess (cv2.fisheye.calibrate: {problem})"
-    D = np.zeros(4) if D is None else D
-    # OpenCV's per-view poses are wrong for views reaching past 90 degrees: redo them all
-    rvecs, tvecs = _pnp(views, K, D)
-    obj = [v.object_points for v in views]
-    img = [v.image_points for v in views]
-    rms, K, D, rvecs, tvecs = fisheye.refine(obj, img, K, D, rvecs, tvecs)
-    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+    if found is None:
         raise CalibrationError(
-            f"the fisheye solve diverged from a focal guess of {f0:.0f} px; pass "
-            "--focal-guess PX near the lens's focal length in pixels"
+            "the fisheye solve diverged from every start (focal lengths around "
+            f"{cfg.focal_guess_px or 'the searched guess'} px); pass --focal-guess PX near the "
+            "lens's focal length in pixels"
         )
-    return rms, K, D, rvecs, tvecs, how
+    return found
 
 
 def coverage_grid(views: list[Detection], size: tuple[int, int]) -> np.ndarray:
@@ -221,8 +177,8 @@ def calibrate(
     if len(views) < cfg.min_views:
         raise CalibrationError(f"only {len(views)} usable views; need at least {cfg.min_views}")
     size = views[0].image_size
-    rms, K, D, rvecs, tvecs, how = _best_solve(views, size, cfg)
-    errors = _per_view_rms(views, K, D, rvecs, tvecs)
+    found = _search(views, size, cfg)
+    errors = _per_view_rms(views, found.fit)
     limit = max(cfg.outlier_factor * float(np.median(errors)), cfg.outlier_floor_px)
     if (errors > limit).any() and (errors <= limit).sum() >= cfg.min_views:
         rejected += [
@@ -231,17 +187,38 @@ def calibrate(
             if e > limit
         ]
         views = [v for v, e in zip(views, errors, strict=True) if e <= limit]
-        rms, K, D, rvecs, tvecs, how = _best_solve(views, size, cfg)
-        errors = _per_view_rms(views, K, D, rvecs, tvecs)
+        found = _search(views, size, cfg)
+        errors = _per_view_rms(views, found.fit)
+    fit = found.fit
+    counts = [len(v.ids) for v in views]
+    kept = np.split(fit.inliers, np.cumsum(counts)[:-1])
     per_view = [
-        {"view": v.name, "rms_px": round(float(e), 4), "corners": len(v.ids)}
-        for v, e in zip(views, errors, strict=True)
+        {"view": v.name, "rms_px": round(float(e), 4), "corners": n, "dropped": int(n - k.sum())}
+        for v, e, n, k in zip(views, errors, counts, kept, strict=True)
     ]
+    K, D = camera_matrix(*fit.state.intr[:4]), fit.state.intr[4:].copy()
+    held = None
+    if cfg.folds:
+        held = held_out_error(
+            [v.object_points[k] for v, k in zip(views, kept, strict=True)],
+            [v.image_points[k] for v, k in zip(views, kept, strict=True)],
+            fit.state,
+            cfg.folds,
+        )
     grid = coverage_grid(views, size)
-    result = IntrinsicsResult(K, D, size, rms, per_view, rejected, grid, solver=how)
+    result = IntrinsicsResult(
+        K, D, size, fit.rms_px, per_view, rejected, grid, solver=found.how,
+        robust_rms_px=fit.robust_rms_px, robust_sigma_px=fit.sigma_px,
+        corners_dropped=int((~fit.inliers).sum()), held_out=held, opencv=found.opencv,
+    )  # fmt: skip
     warn = coverage_warning(grid, _visible_cells(K, D, size), cfg.min_cell_share)
     if warn:
         result.warnings.append(warn)
+    if held is not None and held.rms_px > 2.0 * fit.rms_px:
+        result.warnings.append(
+            f"held-out error {held.rms_px:.2f} px is over twice the fit's rms "
+            f"{fit.rms_px:.2f} px: the model fits these views' noise; add more varied views"
+        )
     return result
 
 
