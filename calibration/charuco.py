@@ -125,6 +125,8 @@ class DetectionConfig:
 class BoardDetector:
     """Finds one board in images and judges each view."""
 
+    kind = "ChArUco board"
+
     def __init__(self, spec: BoardSpec, config: DetectionConfig | None = None) -> None:
         self.spec = spec
         self.config = config or DetectionConfig()

@@ -15,29 +15,49 @@ from typing import Any
 
 import numpy as np
 from uvta.calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
+from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.devices import exo_command, fsr_command
 from uvta.calibration.extrinsics import HandEyeConfig, load_transform, wrist_transforms
-from uvta.calibration.intrinsics import CELL_NAMES, IntrinsicsConfig, load_intrinsics
+from uvta.calibration.intrinsics import (
+    CELL_NAMES,
+    IntrinsicsConfig,
+    default_max_rms,
+    load_intrinsics,
+)
 from uvta.calibration.pairing import PairingConfig
-from uvta.calibration.pipeline import run_extrinsics, run_intrinsics
+from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsics
 
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
 
 
-def _board_args(p: argparse.ArgumentParser) -> None:
+def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
     b = BoardSpec()
     g = p.add_argument_group("board (as printed)")
+    if patterns:
+        g.add_argument(
+            "--pattern",
+            choices=("charuco", "chessboard"),
+            default="charuco",
+            help="the board: ChArUco, or a plain chessboard, all of it in every view (charuco)",
+        )
     g.add_argument(
         "--squares-x", type=int, default=b.squares_x, help=f"squares across ({b.squares_x})"
     )
     g.add_argument(
-        "--squares-y", type=int, default=b.squares_y, help=f"squares down ({b.squares_y})"
+        "--squares-y",
+        type=int,
+        default=b.squares_y,
+        help=f"squares down ({b.squares_y}); 9 x 7 squares are 8 x 6 inner corners",
     )
     g.add_argument("--square", type=float, default=b.square, help=f"square side, m ({b.square})")
-    g.add_argument("--marker", type=float, default=b.marker, help=f"marker side, m ({b.marker})")
-    g.add_argument("--dictionary", default=b.dictionary, help=f"ArUco dictionary ({b.dictionary})")
+    g.add_argument(
+        "--marker", type=float, default=b.marker, help=f"ChArUco marker side, m ({b.marker})"
+    )
+    g.add_argument(
+        "--dictionary", default=b.dictionary, help=f"ChArUco ArUco dictionary ({b.dictionary})"
+    )
     g.add_argument(
         "--min-corners-fraction",
         type=float,
@@ -52,9 +72,11 @@ def _board_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _detector(args: argparse.Namespace) -> BoardDetector:
-    spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)
+def _detector(args: argparse.Namespace) -> BoardDetector | ChessboardDetector:
     cfg = DetectionConfig(args.min_corners_fraction, max_edge_width_px=args.max_edge_width)
+    if getattr(args, "pattern", "charuco") == "chessboard":
+        return ChessboardDetector(ChessboardSpec(args.squares_x, args.squares_y, args.square), cfg)
+    spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)
     return BoardDetector(spec, cfg)
 
 
@@ -81,16 +103,45 @@ def build_parser() -> argparse.ArgumentParser:
         help="the rig's calibration file to update",
     )
 
-    s = sub.add_parser("intrinsics", parents=[common], help="fisheye intrinsics from ChArUco views")
+    s = sub.add_parser(
+        "intrinsics",
+        parents=[common],
+        help="fisheye intrinsics from views of a ChArUco board or chessboard",
+        description="Fisheye (Kannala-Brandt) intrinsics from views of a ChArUco board or a "
+        "chessboard, or from corner correspondences found by any detector (--points). "
+        "Prints the fit rms, the rms before gross corner errors were dropped, and a k-fold "
+        "held-out error (how well the result predicts views it did not see).",
+    )
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, help="folder of PNG/JPEG views of the board")
     src.add_argument("--episode", type=Path, help="a recorded episode (.mcap) of the board")
-    _board_args(s)
+    src.add_argument(
+        "--points",
+        type=Path,
+        help="corners from another detector: OpenCV FileStorage XML/YAML (one node of "
+        "pixels per view) or JSON {image_size, views: [{name, image_points, object_points}]}",
+    )
+    _board_args(s, patterns=True)
+    g = s.add_argument_group("with --points")
+    g.add_argument(
+        "--object-points",
+        type=Path,
+        help="board points (FileStorage, one node per view or one for all; default: the "
+        "inner-corner grid of --squares-x/--squares-y/--square, row by row)",
+    )
+    g.add_argument("--image-size", metavar="WxH", help="image size, when the file lacks it")
     s.add_argument("--out", type=Path, help="also write the result to this JSON file")
-    s.add_argument("--max-rms", type=float, default=1.0, help="refuse a worse fit, px (1.0)")
+    s.add_argument(
+        "--max-rms",
+        type=float,
+        help="refuse a worse fit, px (default: 1 px per 1000 px of image diagonal, at least 1)",
+    )
     s.add_argument("--force", action="store_true", help="store the result even above --max-rms")
     s.add_argument("--focal-guess", type=float, help="rough focal length, px (default: searched)")
     s.add_argument("--max-views", type=int, default=40, help="views used at most (40)")
+    s.add_argument(
+        "--folds", type=int, default=4, help="k of the k-fold held-out error, 0 for none (4)"
+    )
 
     s = sub.add_parser(
         "extrinsics", parents=[common], help="camera-to-tracker and the wrist frame (hand-eye)"
@@ -163,11 +214,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _print_intrinsics(res: Any) -> None:
     K, D = res.K, res.D
-    print(f"fisheye intrinsics from {res.views_used} views: rms {res.rms_px:.3f} px")
+    n = sum(v["corners"] for v in res.per_view)
+    held = res.held_out
+    print(
+        f"fisheye intrinsics from {res.views_used} views: rms {res.rms_px:.3f} px over "
+        f"{n - res.corners_dropped} of {n} corners (robust fit of all: {res.robust_rms_px:.3f} "
+        f"px, noise sigma {res.robust_sigma_px:.3f} px per axis)"
+    )
+    if held is not None:
+        print(f"  held-out error ({held.folds}-fold by view): {held.rms_px:.3f} px")
     print(
         f"  fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}  "
         f"D [{', '.join(f'{d:.5f}' for d in D)}]"
     )
+    print(f"  solver: {res.solver}")
     reasons: dict[str, int] = {}
     for r in res.rejected:
         key = r["reason"].split(":")[0]
@@ -180,17 +240,32 @@ def _print_intrinsics(res: Any) -> None:
 
 
 def _intrinsics(args: argparse.Namespace) -> int:
-    cfg = IntrinsicsConfig(max_rms_px=args.max_rms, focal_guess_px=args.focal_guess)
-    res, input_id = run_intrinsics(_detector(args), args.images, args.episode, cfg, args.max_views)
+    if args.folds < 0 or args.folds == 1:
+        raise CalibrationError(f"--folds {args.folds}: give 0 (none) or at least 2")
+    if args.out is not None and args.out.exists() and not args.force:
+        raise CalibrationError(f"--out {args.out}: exists; pass --force to replace it")
+    cfg = IntrinsicsConfig(
+        max_rms_px=args.max_rms, focal_guess_px=args.focal_guess, folds=args.folds
+    )
+    points = None
+    if args.points is not None:
+        points = PointsInput(args.points, args.object_points, args.image_size)
+    elif args.object_points is not None or args.image_size is not None:
+        raise CalibrationError("--object-points and --image-size go with --points only")
+    detector = _detector(args)
+    res, input_id = run_intrinsics(detector, args.images, args.episode, cfg, args.max_views, points)
     _print_intrinsics(res)
     for w in res.warnings:
         print(f"WARNING: {w}", file=sys.stderr)
-    if res.rms_px > args.max_rms and not args.force:
+    max_rms = args.max_rms if args.max_rms is not None else default_max_rms(res.image_size)
+    if res.rms_px > max_rms and not args.force:
+        w, h = res.image_size
+        said = "--max-rms" if args.max_rms is not None else f"the default --max-rms for {w}x{h}"
         raise CalibrationError(
-            f"rms {res.rms_px:.2f} px is above --max-rms {args.max_rms}: check the board flags "
+            f"rms {res.rms_px:.2f} px is above {said} {max_rms:.2f}: check the board flags "
             "and the worst views (--out lists them), or pass --force; nothing written"
         )
-    doc = {**res.to_dict(), "board": _detector(args).spec.to_dict()}
+    doc = {**res.to_dict(), "max_rms_px": max_rms, "board": detector.spec.to_dict()}
     _finish(args, "intrinsics", doc, input_id)
     return 0
 

@@ -20,12 +20,15 @@ from uvta.calibration.episode_io import Episode
 from uvta.calibration.extrinsics import HandEyeConfig, HandEyeResult, HandEyeView, solve_hand_eye
 from uvta.calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate
 from uvta.calibration.pairing import PairingConfig, pair, static_pose
+from uvta.calibration.points import load_points
 from uvta.calibration.views import (
+    Detector,
     check_usable,
     detect_all,
     folder_images,
     read_episode,
     read_folder,
+    unreadable_summary,
 )
 
 from uvta.archive.topics import CAMERA_IMAGE, tracker_pose_topic
@@ -61,15 +64,41 @@ def _spread(items: list[Any], n: int) -> list[Any]:
     return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
 
 
+@dataclass(frozen=True)
+class PointsInput:
+    """Correspondences from a file (`--points`), instead of images."""
+
+    path: Path
+    object_points: Path | None = None
+    image_size: str | None = None  # WIDTHxHEIGHT, when the file does not say
+
+
 def run_intrinsics(
-    detector: BoardDetector,
+    detector: Detector,
     images: Path | None = None,
     episode: Path | None = None,
     config: IntrinsicsConfig | None = None,
     max_views: int = 40,
+    points: PointsInput | None = None,
 ) -> tuple[IntrinsicsResult, str]:
-    """Fisheye intrinsics from a folder of images or an episode's camera stream."""
+    """Fisheye intrinsics from a folder of images, an episode's camera stream or a points file."""
     cfg = config or IntrinsicsConfig()
+    if points is not None:
+        spec = detector.spec
+        detections, _, input_id = load_points(
+            points.path,
+            points.object_points,
+            (spec.squares_x, spec.squares_y),
+            spec.square,
+            points.image_size,
+        )
+        usable = [d for d in detections if d.usable]
+        if len(usable) < cfg.min_views:
+            raise CalibrationError(
+                f"--points {points.path}: {len(usable)} usable views of {len(detections)} "
+                f"(need {cfg.min_views})"
+            )
+        return calibrate(detections, cfg), input_id
     if images is not None:
         paths = folder_images(images)
         detections, samples = detect_all(detector, read_folder(paths))
@@ -93,6 +122,9 @@ def run_intrinsics(
         elif id(d) not in chosen:
             d.reason = f"thinned: more than --max-views {max_views} views"
     result = calibrate(detections, cfg)
+    unreadable = unreadable_summary(detections)
+    if unreadable:
+        result.warnings.insert(0, unreadable)
     return result, input_id
 
 
