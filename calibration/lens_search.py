@@ -91,7 +91,7 @@ def opencv_calibrate(
 
 def _opencv_reason(e: cv2.error) -> str:
     """OpenCV's own words for a failure, without its source paths."""
-    text = " ".join(str(getattr(e, "err", "") or e).split())
+    text = " ".join(str(getattr(e, "err", "") or e).replace("> ", " ").split())
     return text if len(text) <= 200 else text[:197] + "..."
 
 

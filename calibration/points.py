@@ -44,10 +44,13 @@ def _node_values(node: cv2.FileNode) -> np.ndarray:
 
 def _read_storage(path: Path, what: str) -> tuple[list[str], list[np.ndarray], dict[str, int]]:
     """(node names, flat numbers of each, image size entries) of a FileStorage file."""
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
-        fs = None
+    head = path.read_bytes()[:64].lstrip()
+    fs = None
+    if head.startswith((b"<?xml", b"<opencv_storage", b"%YAML")):  # else OpenCV logs noise
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError):  # a damaged file raises either
+            fs = None
     if fs is None or not fs.isOpened():
         raise CalibrationError(
             f"{what} {path}: not an OpenCV FileStorage (XML/YAML) or points JSON file"

@@ -97,3 +97,65 @@ def test_missing_or_broken_episode(
     assert words in one_line_error(
         capsys, ["intrinsics", "--episode", str(path)], tmp_path / "r.json"
     )
+
+
+def test_files_that_are_not_images_are_named(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    views = tmp_path / "views"
+    views.mkdir()
+    (views / "a.png").write_text("version https://git-lfs.github.com/spec/v1\noid sha256:00\n")
+    (views / "b.jpg").write_text("not a photo\n")
+    err = one_line_error(capsys, ["intrinsics", "--images", str(views)], tmp_path / "r.json")
+    assert "no image can be read" in err
+    assert "a.png is a Git LFS pointer" in err and "git lfs pull" in err
+    assert "b.jpg is text, not an image" in err
+
+
+def test_chessboard_not_in_view(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rng = np.random.default_rng(1)
+    (tmp_path / "views").mkdir()
+    for i in range(3):
+        img = cv2.GaussianBlur(rng.integers(0, 255, (480, 640), dtype=np.uint8), (0, 0), 3)
+        cv2.imwrite(str(tmp_path / "views" / f"wall_{i}.png"), img)
+    args = ["intrinsics", "--images", str(tmp_path / "views"), "--pattern", "chessboard"]
+    args += ["--squares-x", "9", "--squares-y", "7"]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "no chessboard" in err and "8x6 inner corners" in err and "3 images" in err
+
+
+def _storage(path: Path, views: list[np.ndarray]) -> Path:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for i, v in enumerate(views):
+        fs.write(f"image_{i}", v.astype(np.float64))
+    fs.release()
+    return path
+
+
+def test_points_file_without_image_size(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    pts = _storage(tmp_path / "left.yaml", [np.zeros((24, 2))] * 6)
+    err = one_line_error(capsys, ["intrinsics", "--points", str(pts)], tmp_path / "r.json")
+    assert "does not give the image size" in err and "--image-size" in err
+
+
+def test_points_that_do_not_fit_the_board(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    pts = _storage(tmp_path / "left.xml", [np.zeros((30, 2))] * 6)
+    args = ["intrinsics", "--points", str(pts), "--image-size", "640x480"]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "image_0 has 30 points" in err and "24 inner corners" in err
+
+
+def test_points_file_that_is_neither_format(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    pts = tmp_path / "corners.txt"
+    pts.write_text("1 2 3\n")
+    args = ["intrinsics", "--points", str(pts), "--image-size", "640x480"]
+    err = one_line_error(capsys, args, tmp_path / "r.json")
+    assert "not an OpenCV FileStorage" in err
+
+
+def test_existing_out_file_is_kept(
+    image_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    out = tmp_path / "mine.json"
+    out.write_text("{}")
+    args = ["intrinsics", "--images", str(image_folder), "--out", str(out)]
+    assert "exists; pass --force" in one_line_error(capsys, args, tmp_path / "r.json")
+    assert out.read_text() == "{}"

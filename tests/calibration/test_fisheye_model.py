@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from uvta.calibration import fisheye
+from uvta.calibration import bundle, fisheye
 from uvta.calibration.charuco import BoardSpec
 from uvta.calibration.intrinsics import IntrinsicsConfig, calibrate
 from uvta.sim.calibration_views import exact_detections, sample_poses
@@ -25,6 +25,21 @@ def test_projection_matches_opencv_in_front_of_the_lens() -> None:
         pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), LENS.K, LENS.D
     )
     assert np.abs(ours - theirs.reshape(-1, 2)).max() < 1e-9
+
+
+def test_solver_derivatives_match_opencvs_jacobian() -> None:
+    # cv2.fisheye.projectPoints returns d pixel / d (f, c, k, rvec, tvec, alpha)
+    rng = np.random.default_rng(2)
+    obj = np.c_[rng.uniform(-0.1, 0.1, (60, 2)), np.zeros(60)]
+    rvec, tvec = np.array([0.3, -0.2, 0.1]), np.array([0.02, -0.01, 0.15])
+    px, jac = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, LENS.K, LENS.D)
+    jac = jac.reshape(-1, 2, 15)
+    cam = obj @ cv2.Rodrigues(rvec)[0].T + tvec
+    intr = np.r_[LENS.K[0, 0], LENS.K[1, 1], LENS.K[0, 2], LENS.K[1, 2], LENS.D]
+    ours, d_cam, d_intr = bundle.project_with_jacobians(cam, intr)
+    assert np.abs(ours - px.reshape(-1, 2)).max() < 1e-9
+    assert np.abs(d_intr - jac[:, :, :8]).max() < 1e-9 * np.abs(jac[:, :, :8]).max()
+    assert np.abs(d_cam - jac[:, :, 11:14]).max() < 1e-9 * np.abs(d_cam).max()  # d/d tvec
 
 
 def test_rays_invert_the_projection_beyond_90_degrees() -> None:
