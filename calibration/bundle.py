@@ -197,7 +197,7 @@ def solve(
         trial = _apply(st, da, dp)
         new, *trial_blocks = _normal_equations(b, trial, w)  # steps are mostly taken
         if np.isfinite(new) and new < cost:
-            converged = cost - new < 1e-12 * cost + 1e-20
+            converged = cost - new < 1e-10 * cost + 1e-20  # pixels to ~1e-5 of their noise
             st, lam, cost, blocks = trial, max(lam / 3.0, 1e-9), new, trial_blocks
             if converged:
                 break

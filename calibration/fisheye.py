@@ -98,9 +98,11 @@ def planar_poses(
     import cv2
 
     rvecs, tvecs = [], []
-    for o, p in zip(object_points, image_points, strict=True):
-        obj, img = np.asarray(o, float).reshape(-1, 3), np.asarray(p, float).reshape(-1, 2)
-        ray = rays(img, K, D, theta_max=np.deg2rad(80.0))
+    counts = [len(np.asarray(p).reshape(-1, 2)) for p in image_points]
+    all_px = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in image_points])
+    all_rays = np.split(rays(all_px, K, D, theta_max=np.deg2rad(80.0)), np.cumsum(counts)[:-1])
+    for o, ray in zip(object_points, all_rays, strict=True):
+        obj = np.asarray(o, float).reshape(-1, 3)
         use = np.isfinite(ray[:, 2])
         ok = False
         if use.sum() >= 4:

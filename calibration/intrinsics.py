@@ -22,7 +22,7 @@ import numpy as np
 from uvta.calibration import bundle, fisheye
 from uvta.calibration.charuco import Detection
 from uvta.calibration.holdout import HeldOut, held_out_error
-from uvta.calibration.lens_search import best_fit, camera_matrix
+from uvta.calibration.lens_search import Search, best_fit, camera_matrix
 from uvta.calibration.robust_fit import Fit
 
 from uvta.rig_calibration import CalibrationError
@@ -111,7 +111,7 @@ def _per_view_rms(views: list[Detection], fit: Fit) -> np.ndarray:
     return np.sqrt(np.bincount(b.view, weights=sq, minlength=len(views)) / np.maximum(n, 1))
 
 
-def _search(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConfig) -> Any:
+def _search(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConfig) -> Search:
     found = best_fit(
         [v.object_points for v in views],
         [v.image_points for v in views],
@@ -121,9 +121,8 @@ def _search(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConfig
     )
     if found is None:
         raise CalibrationError(
-            "the fisheye solve diverged from every start (focal lengths around "
-            f"{cfg.focal_guess_px or 'the searched guess'} px); pass --focal-guess PX near the "
-            "lens's focal length in pixels"
+            "the fisheye solve diverged from every start (cv2.fisheye.calibrate's result and "
+            "three focal guesses); pass --focal-guess PX near the lens's focal length in pixels"
         )
     return found
 

@@ -8,6 +8,7 @@ same corners better. `how` in its answer says which start won and what OpenCV di
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -22,6 +23,7 @@ from uvta.calibration.robust_fit import (
     valid,
 )
 
+OPENCV = "cv2.fisheye.calibrate"
 FOCAL_FACTORS = (1.0, 0.85, 1.18)  # around the equidistant guess: real lenses differ by ~15%
 
 
@@ -32,7 +34,7 @@ def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 def focal_guess(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int]) -> float:
     """A rough focal length (px): the equidistant lens (D = 0) under which views fit best."""
-    picks = list(range(0, len(obj), max(1, len(obj) // 8)))  # a few views pin a rough focal
+    picks = list(range(0, len(obj), max(1, len(obj) // 6)))  # a few views pin a rough focal
 
     worst = float(np.hypot(*size))  # a view that cannot be posed fits no better than this
 
@@ -59,9 +61,9 @@ def focal_guess(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, i
             errs.append(min(rms, worst) if np.isfinite(rms) else worst)
         return float(np.median(errs))
 
-    coarse = size[0] / np.pi * np.geomspace(0.35, 3.0, 15)
+    coarse = size[0] / np.pi * np.geomspace(0.35, 3.0, 12)  # steps of 21%
     best = coarse[int(np.argmin([misfit(f) for f in coarse]))]
-    fine = best * np.geomspace(0.9, 1.1, 7)
+    fine = best * np.geomspace(0.88, 1.12, 5)
     return float(fine[int(np.argmin([misfit(f) for f in fine]))])
 
 
@@ -105,10 +107,6 @@ class Search:
     opencv: dict[str, object]  # what cv2.fisheye.calibrate did: fx, rms_px or error
 
 
-def _state_K_D(st: bundle.State) -> tuple[np.ndarray, np.ndarray]:
-    return camera_matrix(*st.intr[:4]), st.intr[4:].copy()
-
-
 def best_fit(
     obj: list[np.ndarray],
     img: list[np.ndarray],
@@ -119,38 +117,39 @@ def best_fit(
     """The tightest of the starts, finished; None when every start fails."""
     guess = f0 or focal_guess(obj, img, size)
     b = bundle.Bundle.of(obj, img)
-    starts: list[tuple[str, np.ndarray, np.ndarray]] = []
     opencv: dict[str, object] = {"focal_guess_px": round(guess, 2)}
-    try:
-        rms_cv, K_cv, D_cv = opencv_calibrate(obj, img, size, guess, iterations)
-        opencv.update(fx=float(K_cv[0, 0]), fy=float(K_cv[1, 1]), rms_px=rms_cv)
-        if np.all(np.isfinite(K_cv)) and np.all(np.isfinite(D_cv)) and K_cv[0, 0] > 0:
-            starts.append(("cv2.fisheye.calibrate", K_cv, D_cv))
-        else:
-            opencv["error"] = "a non-finite or negative result"
-    except cv2.error as e:
-        opencv["error"] = _opencv_reason(e)
-    for m in FOCAL_FACTORS:
-        f = guess * m
-        starts.append((f"focal {f:.0f} px", camera_matrix(f, f, size[0] / 2, size[1] / 2), None))
-    fits: list[tuple[str, Fit]] = []
-    for label, K, D in starts:
-        st = start_state(b, obj, img, K, np.zeros(4) if D is None else D)
-        fit = plain_solve(b, st, iterations)
-        if valid(fit.state, size) and np.isfinite(fit.sigma_px):
-            fits.append((label, fit))
+    # OpenCV runs in a thread (it releases the GIL) while the focal starts are solved
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        job = pool.submit(opencv_calibrate, obj, img, size, guess, iterations)
+        fits: list[tuple[str, Fit]] = []
+        for m in FOCAL_FACTORS:
+            f = guess * m
+            K = camera_matrix(f, f, size[0] / 2, size[1] / 2)
+            fit = plain_solve(b, start_state(b, obj, img, K), iterations)
+            fits.append((f"focal {f:.0f} px", fit))
+        try:
+            rms_cv, K_cv, D_cv = job.result()
+            opencv.update(fx=float(K_cv[0, 0]), fy=float(K_cv[1, 1]), rms_px=rms_cv)
+            if np.all(np.isfinite(K_cv)) and np.all(np.isfinite(D_cv)) and K_cv[0, 0] > 0:
+                st = start_state(b, obj, img, K_cv, D_cv)
+                fits.insert(0, (OPENCV, plain_solve(b, st, iterations)))
+            else:
+                opencv["error"] = "a non-finite or negative result"
+        except cv2.error as e:
+            opencv["error"] = _opencv_reason(e)
+    fits = [(lab, fit) for lab, fit in fits if valid(fit.state, size) and np.isfinite(fit.sigma_px)]
     if not fits:
         return None
-    # each start's basin is ranked by the robust sigma of its least-squares minimum; only
-    # the winner is reweighted (a gross error moves every basin's minimum alike)
+    # each start is ranked by the robust sigma of its least-squares minimum (the median
+    # ignores gross errors); only the winner is reweighted, which is where the time goes
     label, best = min(fits, key=lambda lf: lf[1].sigma_px)
-    cv_fit = next((f for lab, f in fits if lab == "cv2.fisheye.calibrate"), None)
+    cv_fit = next((f for lab, f in fits if lab == OPENCV), None)
     if cv_fit is not None and cv_fit.sigma_px <= best.sigma_px * (1 + 1e-4):
-        label, best = "cv2.fisheye.calibrate", cv_fit  # the same minimum: say OpenCV's
+        label, best = OPENCV, cv_fit  # the same minimum: say OpenCV's
     best = robust_solve(b, best, iterations)
     done = finish(b, best, iterations)
     how = _describe(label, opencv, fits, best)
-    if cv_fit is not None and cv_fit is not best:
+    if cv_fit is not None and label != OPENCV:
         # trust OpenCV whenever it fits the same corners better
         cv_done = finish(b, Fit(cv_fit.state, cv_fit.sigma_px, cv_fit.robust_rms_px, best.inliers))
         if cv_done.rms_px < done.rms_px - 1e-9:
@@ -172,10 +171,10 @@ def _describe(label: str, opencv: dict[str, object], fits: list[tuple[str, Fit]]
             f"cv2.fisheye.calibrate from a focal guess of {guess:.0f} px gave fx "
             f"{opencv['fx']:.2f}, rms {opencv['rms_px']:.3f} px"
         )
-    if label == "cv2.fisheye.calibrate":
+    if label == OPENCV:
         n = len(fits)
         return f"{cv}; refined (robust sigma {best.sigma_px:.3f} px), the tightest of {n} starts"
-    cv_fit = next((f for lab, f in fits if lab == "cv2.fisheye.calibrate"), None)
+    cv_fit = next((f for lab, f in fits if lab == OPENCV), None)
     worse = (
         f"; its refinement fits looser (robust sigma {cv_fit.sigma_px:.3f} px)"
         if cv_fit is not None

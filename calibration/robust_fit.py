@@ -17,7 +17,7 @@ import numpy as np
 from uvta.calibration import bundle, fisheye
 
 HUBER_SIGMAS = 2.5  # corners beyond this many robust sigmas are down-weighted
-ROBUST_ROUNDS = 3
+ROBUST_ROUNDS = 2  # enough to tell the gross errors; the plain finish sets the result
 INLIER_SIGMAS = 8.0  # beyond this many robust sigmas a corner is a gross error
 
 
@@ -38,9 +38,14 @@ def robust_sigma(err: np.ndarray) -> float:
 
 
 def start_state(
-    b: bundle.Bundle, obj: list[np.ndarray], img: list[np.ndarray], K: np.ndarray, D: np.ndarray
+    b: bundle.Bundle,
+    obj: list[np.ndarray],
+    img: list[np.ndarray],
+    K: np.ndarray,
+    D: np.ndarray | None = None,
 ) -> bundle.State:
     """K, D with every view's pose from planar PnP on its rays (the solve refines them)."""
+    D = np.zeros(4) if D is None else D
     rvecs, tvecs = fisheye.planar_poses(obj, img, K, D)
     intr = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ravel(D)[:4]].astype(float)
     return bundle.State(intr, bundle.rotation_matrices(np.array(rvecs)), np.array(tvecs))

@@ -65,3 +65,18 @@ def test_recovers_the_lens_from_points_with_0_3_px_noise(seed: int) -> None:
     # 0.3 px per axis is 0.42 px per corner; the fit leaves a little less
     assert 0.3 < res.rms_px < 0.5
     assert res.views_used == len(views) >= 30
+    # the record says truly what OpenCV did from the same start
+    f = res.opencv["focal_guess_px"]
+    guess = np.array([[f, 0, 320], [0, f, 240], [0, 0, 1.0]])
+    flags = cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC
+    flags |= cv2.fisheye.CALIB_FIX_SKEW
+    try:
+        cv2.fisheye.calibrate(
+            [v.object_points.reshape(-1, 1, 3) for v in views],
+            [v.image_points.reshape(-1, 1, 2) for v in views],
+            (640, 480), guess, np.zeros((4, 1)), flags=flags, criteria=(3, 20, 1e-6),
+        )  # fmt: skip
+        assert "failed" not in res.solver and "gave fx" in res.solver
+    except cv2.error:
+        assert "cv2.fisheye.calibrate from a focal guess" in res.solver and "failed" in res.solver
+    assert "diverged" not in res.solver

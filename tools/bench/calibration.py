@@ -65,7 +65,7 @@ def opencv_calibrate(views: list[Detection]) -> float:
 
 
 def timed(fn: Callable[[], object]) -> tuple[float, object]:
-    """(seconds, result) of one call."""
+    """(wall seconds, result) of one call."""
     t = time.perf_counter()
     out = fn()
     return time.perf_counter() - t, out
