@@ -113,11 +113,16 @@ def build_parser() -> argparse.ArgumentParser:
         "held-out error (how well the result predicts views it did not see).",
     )
     src = s.add_mutually_exclusive_group(required=True)
-    src.add_argument("--images", type=Path, help="folder of PNG/JPEG views of the board")
-    src.add_argument("--episode", type=Path, help="a recorded episode (.mcap) of the board")
+    src.add_argument(
+        "--images", type=Path, metavar="DIR", help="folder of PNG/JPEG views of the board"
+    )
+    src.add_argument(
+        "--episode", type=Path, metavar="FILE", help="a recorded episode (.mcap) of the board"
+    )
     src.add_argument(
         "--points",
         type=Path,
+        metavar="FILE",
         help="corners from another detector: OpenCV FileStorage XML/YAML (one node of "
         "pixels per view) or JSON {image_size, views: [{name, image_points, object_points}]}",
     )
@@ -126,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--object-points",
         type=Path,
+        metavar="FILE",
         help="board points (FileStorage, one node per view or one for all; default: the "
         "inner-corner grid of --squares-x/--squares-y/--square, row by row)",
     )
@@ -233,7 +239,12 @@ def _print_intrinsics(res: Any) -> None:
         key = r["reason"].split(":")[0]
         reasons[key] = reasons.get(key, 0) + 1
     if reasons:
-        print("  rejected: " + ", ".join(f"{k} {v}" for k, v in reasons.items()))
+        soft = (
+            " (a soft lens keeps them with a wider --max-edge-width)"
+            if "blurred" in reasons
+            else ""
+        )
+        print("  rejected: " + ", ".join(f"{k} {v}" for k, v in reasons.items()) + soft)
     print("  corners per image region:")
     for names, row in zip(CELL_NAMES, res.coverage, strict=True):
         print("   " + "".join(f"{n:>14} {int(c):4d}" for n, c in zip(names, row, strict=True)))

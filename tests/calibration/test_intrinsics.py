@@ -9,7 +9,7 @@ from uvta.calibration.charuco import BoardDetector, BoardSpec
 from uvta.calibration.cli import main
 from uvta.calibration.intrinsics import IntrinsicsConfig, calibrate, coverage_grid
 from uvta.sim.calibration_episode import SimEpisodeTruth
-from uvta.sim.calibration_views import BoardRenderer, SimViews
+from uvta.sim.calibration_views import BoardRenderer, SimViews, exact_detections, sample_poses
 from uvta.sim.fisheye_render import FisheyeIntrinsics
 
 from uvta.rig_calibration import load_document
@@ -139,3 +139,27 @@ def test_episode_camera_stream_recovers_the_lens(
     assert_lens(np.array(doc["K"]))
     assert doc["rms_px"] < 0.5
     assert any(r["reason"].startswith("repeat") for r in doc["rejected"])  # still frames
+
+
+def test_high_resolution_noisy_corners_pass_the_default_rms_limit(tmp_path: Path) -> None:
+    # 1920x1208 corners are noisier in pixels: 0.9 px per axis fits ~1.3 px, above 1 px
+    lens = FisheyeIntrinsics(1920, 1208, np.diag([696.0, 696.0, 1.0]), LENS.D)
+    lens.K[:2, 2] = 960.0, 604.0
+    spec = BoardSpec(12, 9, 0.04, 0.03)
+    views = exact_detections(sample_poses(spec, lens, 30, 5), lens, spec, 0.9, 5)
+    doc = {
+        "image_size": [1920, 1208],
+        "views": [
+            {"name": v.name, "image_points": v.image_points.tolist(),
+             "object_points": v.object_points.tolist()}
+            for v in views
+        ],
+    }  # fmt: skip
+    points, out = tmp_path / "corners.json", tmp_path / "intrinsics.json"
+    points.write_text(json.dumps(doc))
+    rig = str(tmp_path / "rig.json")
+    args = ["--rig-calibration", rig, "intrinsics", "--points", str(points), "--out", str(out)]
+    assert main([*args, "--folds", "0"]) == 0
+    res = json.loads(out.read_text())
+    assert 1.1 < res["rms_px"] < 1.5 and abs(res["max_rms_px"] - np.hypot(1920, 1208) / 1000) < 1e-9
+    assert abs(res["K"][0][0] / 696.0 - 1) < 0.005 and res["held_out"] is None
