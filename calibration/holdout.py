@@ -46,6 +46,10 @@ def held_out_error(
     min_train_views: int = 4,
 ) -> HeldOut | None:
     """k-fold held-out rms from the full solution `full` (None when too few views)."""
+    keep = [i for i, p in enumerate(image_points) if len(p) >= 4]  # a pose needs 4 points
+    object_points = [object_points[i] for i in keep]
+    image_points = [image_points[i] for i in keep]
+    full = bundle.State(full.intr, full.R[keep], full.t[keep])
     n = len(object_points)
     if folds < 2 or n - int(np.ceil(n / folds)) < min_train_views:
         return None

@@ -108,7 +108,8 @@ def _per_view_rms(views: list[Detection], fit: Fit) -> np.ndarray:
     b = bundle.Bundle.of([v.object_points for v in views], [v.image_points for v in views])
     sq = np.sum(bundle.residuals(b, fit.state) ** 2, axis=1) * fit.inliers
     n = np.bincount(b.view, weights=fit.inliers.astype(float), minlength=len(views))
-    return np.sqrt(np.bincount(b.view, weights=sq, minlength=len(views)) / np.maximum(n, 1))
+    rms = np.sqrt(np.bincount(b.view, weights=sq, minlength=len(views)) / np.maximum(n, 1))
+    return np.where(n >= 4, rms, np.inf)  # a view of (nearly) only gross errors is an outlier
 
 
 def _search(views: list[Detection], size: tuple[int, int], cfg: IntrinsicsConfig) -> Search:
@@ -181,7 +182,12 @@ def calibrate(
     limit = max(cfg.outlier_factor * float(np.median(errors)), cfg.outlier_floor_px)
     if (errors > limit).any() and (errors <= limit).sum() >= cfg.min_views:
         rejected += [
-            {"view": v.name, "reason": f"outlier: {e:.2f} px rms"}
+            {
+                "view": v.name,
+                "reason": f"outlier: {e:.2f} px rms"
+                if np.isfinite(e)
+                else "outlier: fewer than 4 corners fit the lens",
+            }
             for v, e in zip(views, errors, strict=True)
             if e > limit
         ]
