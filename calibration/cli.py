@@ -255,9 +255,7 @@ def _intrinsics(args: argparse.Namespace) -> int:
         raise CalibrationError(f"--folds {args.folds}: give 0 (none) or at least 2")
     if args.out is not None and args.out.exists() and not args.force:
         raise CalibrationError(f"--out {args.out}: exists; pass --force to replace it")
-    cfg = IntrinsicsConfig(
-        max_rms_px=args.max_rms, focal_guess_px=args.focal_guess, folds=args.folds
-    )
+    cfg = IntrinsicsConfig(focal_guess_px=args.focal_guess, folds=args.folds)
     points = None
     if args.points is not None:
         points = PointsInput(args.points, args.object_points, args.image_size)

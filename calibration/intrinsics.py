@@ -36,9 +36,9 @@ CELL_NAMES = (
 
 @dataclass(frozen=True)
 class IntrinsicsConfig:
-    """Acceptance thresholds and solver settings."""
+    """Acceptance thresholds and solver settings (the rms limit is the caller's:
+    `default_max_rms`)."""
 
-    max_rms_px: float | None = None  # refuse a worse fit (unless forced); None: default_max_rms
     min_views: int = 6
     outlier_factor: float = 3.0  # drop views whose rms exceeds this times the median
     outlier_floor_px: float = 0.5  # ... and this
