@@ -18,8 +18,11 @@ from uvta.calibration.charuco import Detection, DetectionConfig, edge_width
 
 from uvta.rig_calibration import CalibrationError
 
-CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-SB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+# FAST_CHECK turns an image without a board away in ~30 ms instead of ~0.5 s
+CLASSIC_FLAGS = (
+    cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+)
+SB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY  # EXHAUSTIVE: 3 s a miss
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
 
 
@@ -80,10 +83,12 @@ class ChessboardDetector:
             ok, c = cv2.findChessboardCorners(grey, pattern, flags=CLASSIC_FLAGS)
             if ok:
                 return pattern, self._subpix(grey, c.reshape(-1, 2), pattern)
-        for pattern in self._patterns:
-            ok, c = cv2.findChessboardCornersSB(grey, pattern, flags=SB_FLAGS)
-            if ok:
-                return pattern, c.reshape(-1, 2).astype(np.float64)  # already sub-pixel
+        # both detectors find the board turned either way; the second pattern above only
+        # spares the classic one a miss, while the slow fallback tries one
+        pattern = self._patterns[0]
+        ok, c = cv2.findChessboardCornersSB(grey, pattern, flags=SB_FLAGS)
+        if ok:
+            return pattern, c.reshape(-1, 2).astype(np.float64)  # already sub-pixel
         return None
 
     @staticmethod
