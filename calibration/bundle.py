@@ -10,7 +10,7 @@ the pose derivative simple: d(RX)/dw = -[RX]x.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -24,6 +24,8 @@ class Bundle:
     obj: np.ndarray  # (N, 3) board points, m
     img: np.ndarray  # (N, 2) measured pixels
     n_views: int
+    pad_mask: np.ndarray = field(init=False)  # (n_views, most corners) bool
+    pad_index: np.ndarray = field(init=False)  # (n_views, most corners) corner index
 
     def __post_init__(self) -> None:
         grouped = not np.any(np.diff(self.view) < 0)
