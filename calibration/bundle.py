@@ -134,12 +134,6 @@ def residuals(b: Bundle, st: State) -> np.ndarray:
     return px - b.img
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    return out - out.transpose(0, 2, 1)
-
-
 def _normal_equations(
     b: Bundle, st: State, w: np.ndarray
 ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -148,7 +142,9 @@ def _normal_equations(
     p = np.einsum("nij,nj->ni", st.R[b.view], b.obj)
     px, d_cam, d_intr = project_with_jacobians(p + st.t[b.view], st.intr)
     e = (px - b.img) * w[:, None]
-    J = np.concatenate([d_intr, d_cam @ -_skew(p), d_cam], axis=2) * w[:, None, None]
+    # d pixel / d w = d_cam @ -[p]x, row by row a cross product: p x (row of d_cam)
+    d_rot = np.cross(p[:, None, :], d_cam)
+    J = np.concatenate([d_intr, d_rot, d_cam], axis=2) * w[:, None, None]
     JtJ, Jte = b.per_view_gram(J, e)
     U = JtJ[:, :8, :8].sum(axis=0)
     return float(np.sum(e * e)), U, JtJ[:, 8:, 8:], JtJ[:, :8, 8:], Jte[:, :8].sum(0), Jte[:, 8:]
