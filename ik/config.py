@@ -1,8 +1,9 @@
 """Retargeting weights and the soft joint couplings, read from a TOML file.
 
 Residual units: fingertip positions and thumb-to-finger vectors in millimetres, so a weight
-of 1 makes 1 mm cost 1; direction, coupling and temporal weights say how many millimetres
-of fingertip error one unit (of direction, or one radian) is worth.
+of 1 makes 1 mm cost 1; direction and coupling weights say how many millimetres of
+fingertip error one unit (of direction, or one radian) is worth; the temporal weight comes
+from a joint speed (see `Weights.temporal`).
 """
 
 from __future__ import annotations
@@ -35,8 +36,25 @@ class Weights:
     pinch: float = 4.0  # added to `vector` as a pinch closes
     pinch_near: float = 0.015  # m: thumb-finger distance with the full pinch weight
     pinch_far: float = 0.045  # m: distance from which the pinch weight is zero
-    direction: float = 2.0  # fingertip direction (z axis), when target poses are given
-    temporal: float = 0.3  # towards the previous solution, per rad
+    direction: float = 5.0  # fingertip direction (z axis), when target poses are given
+    # Towards the previous solution: a joint step of joint_speed * dt costs as much as 1 mm
+    # of fingertip error, so the weight is 1 / (joint_speed * dt) mm per rad, where dt is
+    # the time since the previous frame (1 / frame_rate unless the caller says).
+    joint_speed: float = 12.0  # rad/s, about the Sharpa Wave joints' own velocity limits
+    frame_rate: float = 30.0  # Hz
+
+    def __post_init__(self) -> None:
+        if self.joint_speed <= 0.0 or self.frame_rate <= 0.0:
+            raise ValueError("joint_speed and frame_rate must be positive")
+
+    @property
+    def frame_dt(self) -> float:
+        """s, the time step when the caller gives none."""
+        return 1.0 / self.frame_rate
+
+    def temporal(self, dt: float | None = None) -> float:
+        """The temporal weight, mm per rad, for a frame dt seconds after the previous one."""
+        return 1.0 / (self.joint_speed * (self.frame_dt if dt is None else dt))
 
 
 @dataclass(frozen=True)
@@ -60,11 +78,16 @@ class SolverSettings:
     ftol_stall: float = 1e-4  # an accepted step gaining less than this fraction ends it
     min_step: float = 1e-9  # rad: a step below this ends the solve
     fallback: bool = True  # retry a failed solve with ipopt
+    # Rate limit: a warm-started step moves each joint by at most this fraction of its URDF
+    # velocity limit times dt (the hand could not follow faster); 0 turns it off.
+    speed_limit: float = 0.8
     qpsol: str = "daqp"  # QP of each step: "daqp" (compiled from CasADi's copy) or "qrqp"
 
     def __post_init__(self) -> None:
         if self.qpsol not in ("daqp", "qrqp"):
             raise ValueError(f"qpsol must be 'daqp' or 'qrqp', got {self.qpsol!r}")
+        if self.speed_limit < 0.0:
+            raise ValueError(f"speed_limit must be 0 (off) or positive, got {self.speed_limit}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
 

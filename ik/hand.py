@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,8 @@ class HandModel:
     #: Joint and fingertip link names as the file spells them (the vendor's say "pinky").
     file_joint_names: tuple[str, ...] = ()
     file_tip_links: tuple[str, ...] = ()
+    #: (22,) rad/s, each joint's <limit velocity>; inf where the file gives none.
+    velocity: np.ndarray = field(default_factory=lambda: np.full(len(JOINT_NAMES), np.inf))
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Fingertip poses (..., 5, 4, 4) in the palm frame for joint vectors q (..., 22)."""
@@ -160,7 +162,9 @@ def load_hand(urdf: str | Path | None = None) -> HandModel:
             f"hand model {path}: the fingertip chains do not use each of the 22 joints once; "
             "check the joints' parent and child links"
         )
-    return HandModel(path, JOINT_NAMES, lower, upper, chains, tuple(index), tips)
+    velocity = np.array([joints[n]["velocity"] for n in index])
+    velocity[~(velocity > 0.0)] = np.inf  # absent, zero or NaN: no speed limit known
+    return HandModel(path, JOINT_NAMES, lower, upper, chains, tuple(index), tips, velocity)
 
 
 def _parse_joint(el: ET.Element, path: Path) -> dict[str, Any]:
@@ -177,6 +181,7 @@ def _parse_joint(el: ET.Element, path: Path) -> dict[str, Any]:
     limit = el.find("limit")
     lower = float(limit.get("lower", "nan")) if limit is not None else math.nan
     upper = float(limit.get("upper", "nan")) if limit is not None else math.nan
+    velocity = float(limit.get("velocity", "nan")) if limit is not None else math.nan
     if kind == "revolute" and np.linalg.norm(axis) < 1e-12:
         raise HandModelError(f"hand model {path}: joint {name} has a zero axis")
     return {
@@ -188,6 +193,7 @@ def _parse_joint(el: ET.Element, path: Path) -> dict[str, Any]:
         "axis": axis / max(np.linalg.norm(axis), 1e-12),
         "lower": lower,
         "upper": upper,
+        "velocity": velocity,
     }
 
 

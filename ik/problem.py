@@ -1,16 +1,21 @@
 """The retargeting problem as a CasADi least-squares residual r(q; p).
 
 Parameters p, packed by `pack_params`: the five target fingertip positions (m, palm frame),
-five target fingertip directions (unit, zero when unknown), the direction switch (0 or 1)
-and the reference joint vector for the temporal term (the previous solution). Terms, each a
-block of r (millimetre units, see `uvta.ik.config`):
+five target fingertip directions (unit, zero when unknown), the direction switch (0 or 1),
+the reference joint vector for the temporal term (the previous solution) and that term's
+weight (mm per rad, set per frame from the time step). Terms, each a block of r (millimetre
+units, see `uvta.ik.config`):
 
-- fingertip positions;
+- fingertip positions, each target first clamped to its finger's reach (`Reach`): beyond
+  it the finger points straight at the target, and the other terms, not a growing
+  position residual, decide the rest of the posture, so it stays continuous;
 - thumb-to-finger vectors, weighted up as the target pinch closes, so that a human pinch
   stays a pinch on a hand of another size;
 - fingertip directions (low weight, only with target poses);
 - soft linear couplings from the config;
-- a small pull towards the previous solution (it also fixes the redundant directions).
+- a pull towards the previous solution, scaled so that a joint step at a physical joint
+  speed costs as much as a millimetre of fingertip error (it also fixes the redundant
+  directions).
 """
 
 from __future__ import annotations
@@ -23,8 +28,47 @@ from uvta.ik.config import RetargetConfig
 from uvta.ik.hand import HandModel
 from uvta.ik.symbolic import fingertip_frames
 
-N_PARAMS = 15 + 15 + 1 + 22
+N_PARAMS = 15 + 15 + 1 + 22 + 1
 MM = 1000.0  # residuals in millimetres
+REACH_SAMPLES = 20000  # random postures per finger that measure its reach
+
+
+@dataclass(frozen=True)
+class Reach:
+    """Each finger's reach: a ball about its first joint that holds every fingertip position.
+
+    A target further from `base` than `radius` cannot be reached by any posture; how much
+    further is what `beyond` reports. (Closer targets may still be out of the joint limits'
+    cone; their tip error says so.)
+    """
+
+    base: np.ndarray  # (5, 3) m, first joint of each finger, palm frame
+    radius: np.ndarray  # (5,) m
+
+    def beyond(self, tips: np.ndarray) -> np.ndarray:
+        """(5,) m: how far each target (5, 3) lies beyond its finger's reach (0 within)."""
+        return np.maximum(np.linalg.norm(tips - self.base, axis=-1) - self.radius, 0.0)
+
+    def clamp(self, tips: ca.SX) -> ca.SX:
+        """Targets (3, 5) moved towards their finger's base onto the reach ball when outside."""
+        cols = []
+        for f in range(5):
+            base = ca.DM(self.base[f])
+            d = tips[:, f] - base
+            n = ca.norm_2(d)
+            cols.append(base + d * ca.fmin(1.0, self.radius[f] / ca.fmax(n, 1e-9)))
+        return ca.horzcat(*cols)
+
+
+def measure_reach(model: HandModel, seed: int = 0) -> Reach:
+    """The reach balls of `model`: straight fingers and random postures within the limits."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(model.lower, model.upper, (REACH_SAMPLES, len(model.joint_names)))
+    straight = np.clip(np.zeros(len(model.joint_names)), model.lower, model.upper)
+    tips = model.tips(np.vstack([q, straight]))
+    base = np.array([chain[0].origin[:3, 3] for chain in model.chains])
+    radius = np.linalg.norm(tips - base, axis=-1).max(axis=0)
+    return Reach(base, radius)
 
 
 @dataclass(frozen=True)
@@ -38,6 +82,7 @@ class Problem:
     diagnostics: ca.SX  # unweighted errors, laid out as `Diagnostics.split` reads them
     lower: np.ndarray
     upper: np.ndarray
+    reach: Reach
 
     @property
     def objective(self) -> ca.SX:
@@ -50,9 +95,14 @@ class Problem:
 
 
 def pack_params(
-    tips: np.ndarray, dirs: np.ndarray | None, q_ref: np.ndarray, out: np.ndarray | None = None
+    tips: np.ndarray,
+    dirs: np.ndarray | None,
+    q_ref: np.ndarray,
+    temporal: float,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Parameter vector for targets (5, 3), optional directions (5, 3) and q_ref (22,)."""
+    """Parameters for targets (5, 3), optional directions (5, 3), q_ref (22,) and the
+    temporal weight (mm per rad)."""
     p = np.empty(N_PARAMS) if out is None else out
     p[0:15] = np.asarray(tips, dtype=np.float64).reshape(15)
     if dirs is None:
@@ -62,6 +112,7 @@ def pack_params(
         p[15:30] = np.asarray(dirs, dtype=np.float64).reshape(15)
         p[30] = 1.0
     p[31:53] = q_ref
+    p[53] = temporal
     return p
 
 
@@ -75,10 +126,13 @@ def build_problem(model: HandModel, config: RetargetConfig) -> Problem:
     target_dir = ca.reshape(p[15:30], 3, 5)
     dir_on = p[30]
     q_ref = p[31:53]
+    temporal = p[53]
+    reach = measure_reach(model)
+    reachable = reach.clamp(target)
 
     frames = fingertip_frames(model, q)
     terms: list[tuple[str, ca.SX]] = []
-    pos = [w.position * MM * (frames[f][0] - target[:, f]) for f in range(5)]
+    pos = [w.position * MM * (frames[f][0] - reachable[:, f]) for f in range(5)]
     terms.append(("position", ca.vertcat(*pos)))
 
     vec = []
@@ -103,11 +157,13 @@ def build_problem(model: HandModel, config: RetargetConfig) -> Problem:
         rows = [c.weight * e for c, e in zip(config.couplings, coupling, strict=True)]
         terms.append(("coupling", ca.vertcat(*rows)))
 
-    terms.append(("temporal", w.temporal * (q - q_ref)))
+    terms.append(("temporal", temporal * (q - q_ref)))
 
     diag = [ca.norm_2(frames[f][0] - target[:, f]) for f in range(5)]
     diag += [ca.norm_2((frames[f][0] - frames[0][0]) - (target[:, f] - t0)) for f in range(1, 5)]
-    diag += [dir_on * ca.norm_2(frames[f][1][:, 2] - target_dir[:, f]) for f in range(5)]
+    # The angle between the z axes, from their chord (a unit target; 0 without poses).
+    chord = [ca.fmin(ca.norm_2(frames[f][1][:, 2] - target_dir[:, f]), 2.0) for f in range(5)]
+    diag += [dir_on * 2.0 * ca.asin(0.5 * c) for c in chord]
     diag += coupling
 
     blocks = {}
@@ -117,5 +173,5 @@ def build_problem(model: HandModel, config: RetargetConfig) -> Problem:
         start += expr.shape[0]
     residual = ca.vertcat(*[e for _, e in terms])
     return Problem(
-        q, p, residual, blocks, ca.vertcat(*diag), model.lower.copy(), model.upper.copy()
+        q, p, residual, blocks, ca.vertcat(*diag), model.lower.copy(), model.upper.copy(), reach
     )

@@ -22,6 +22,7 @@ from uvta.ik.problem import Problem, build_problem, pack_params
 from uvta.ik.symbolic import fk_function
 
 METHODS = ("gn", "ipopt", "sqpmethod")
+COLD_DT = 1.0  # s: how old the neutral posture counts as on a cold start
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,8 +38,9 @@ class SolveStatus:
     time_s: float
     tip_error: np.ndarray  # (5,) m, fingertip position error
     vector_error: np.ndarray  # (4,) m, thumb-to-finger vector error, index..little
-    direction_error: np.ndarray  # (5,) |z - target z|, zero without target poses
+    direction_error: np.ndarray  # (5,) rad, fingertip z axis to target's; 0 without poses
     coupling: np.ndarray  # (k,) rad, coupling residuals in config order
+    out_of_reach: np.ndarray  # (5,) m, how far each target lies beyond its finger's reach
 
     def replace(self, **changes: object) -> SolveStatus:
         """A copy with some fields changed."""
@@ -89,12 +91,11 @@ class SharpaIK:
         )
         cache = Path(cache_dir) if cache_dir is not None else None
         self._step, self.qpsol = gauss_newton.build_step(self.problem, s.qpsol, compile, cache)
-        self._step.inputs[2][:] = self.model.lower
-        self._step.inputs[3][:] = self.model.upper
         self._fk = fk_function(self.model)
         self._nlps: dict[str, Nlp] = {}
         self.neutral = _neutral(self.model)
         self._last: np.ndarray | None = None
+        self._beyond = np.zeros(5)
         self.status: SolveStatus | None = None
         self.counters = Counters()
 
@@ -116,21 +117,33 @@ class SharpaIK:
         """Fingertip positions (5, 3), palm frame, metres, of the joint vector q (22,)."""
         return np.asarray(self._fk(np.asarray(q, dtype=np.float64))[0]).T.copy()
 
-    def solve(self, tips: np.ndarray, q_prev: np.ndarray | None = None) -> np.ndarray:
+    def solve(
+        self, tips: np.ndarray, q_prev: np.ndarray | None = None, dt: float | None = None
+    ) -> np.ndarray:
         """Joint angles (22,) for fingertip targets (5, 3) positions or (5, 4, 4) poses.
 
         `q_prev` is the warm start and the reference of the temporal term; by default the
-        previous solution of this solver (or the neutral posture after `reset`).
+        previous solution of this solver. `dt` (s) is the time since that posture, which
+        scales the temporal term (default: one frame at the config's frame rate). After
+        `reset` the solve starts cold from the neutral posture, with the temporal term
+        of a posture one second old (it only picks among equally good answers).
         """
         t0 = time.perf_counter()
         pos, dirs = _targets(tips)
+        cold = False
+        if dt is not None and not (np.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
         if q_prev is not None:
             ref = _joints(q_prev)
+        elif self._last is None:
+            ref, dt, cold = self.neutral, COLD_DT, True
         else:
-            ref = self.neutral if self._last is None else self._last
+            ref = self._last
         q0 = np.clip(ref, self.model.lower, self.model.upper)
         params = self._step.inputs[1]
-        pack_params(pos, dirs, q0, out=params)
+        pack_params(pos, dirs, q0, self.config.weights.temporal(dt), out=params)
+        self._beyond = self.problem.reach.beyond(pos)
+        self._bounds(q0, dt, cold)
         if self.method == "gn":
             q = self._solve_gn(q0, t0)
         else:
@@ -151,9 +164,20 @@ class SharpaIK:
             q = out[k] = self.solve(frame, q)
         return out
 
+    def _bounds(self, q0: np.ndarray, dt: float | None, cold: bool) -> None:
+        """This frame's box: the joint limits, within the rate limit of q0 when warm."""
+        lb, ub = self._step.inputs[2], self._step.inputs[3]
+        lb[:], ub[:] = self.model.lower, self.model.upper
+        frac = self.config.solver.speed_limit
+        if frac > 0.0 and not cold:
+            step = self.config.weights.frame_dt if dt is None else dt
+            most = frac * self.model.velocity * step
+            np.maximum(lb, q0 - most, out=lb)
+            np.minimum(ub, q0 + most, out=ub)
+
     def _solve_gn(self, q0: np.ndarray, t0: float) -> np.ndarray:
         res = gauss_newton.solve(self._step, q0, self._stop)
-        q = np.clip(res.q, self.model.lower, self.model.upper, out=res.q)
+        q = np.clip(res.q, self._step.inputs[2], self._step.inputs[3], out=res.q)
         out = self._step.outputs
         self.status = self._status(
             res.converged, "gn", False, res.reason, res.iterations, out[1][0], out[4], t0
@@ -177,9 +201,10 @@ class SharpaIK:
         nlp = self._nlps.get(name)
         if nlp is None:
             nlp = self._nlps[name] = build_nlp(self.problem, name, self.config.solver)
-        sol = nlp.solver(x0=q0, p=params, lbx=self.model.lower, ubx=self.model.upper)
+        lb, ub = self._step.inputs[2].copy(), self._step.inputs[3].copy()
+        sol = nlp.solver(x0=q0, p=params, lbx=lb, ubx=ub)
         stats = nlp.solver.stats()
-        q = np.clip(np.asarray(sol["x"]).ravel(), self.model.lower, self.model.upper)
+        q = np.clip(np.asarray(sol["x"]).ravel(), lb, ub)
         success = bool(stats.get("success", False))
         if fallback and not success:
             self.counters.fallbacks_failed += 1
@@ -219,6 +244,7 @@ class SharpaIK:
             vector_error=diag[5:9].copy(),
             direction_error=diag[9:14].copy(),
             coupling=diag[14 : 14 + k].copy(),
+            out_of_reach=self._beyond.copy(),
         )
 
 

@@ -21,6 +21,12 @@ def tip_errors(ik: SharpaIK, q: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return np.linalg.norm(ik.model.tips(q) - targets, axis=-1)
 
 
+def cold(ik: SharpaIK, target: np.ndarray) -> np.ndarray:
+    """A solve from the neutral posture with no history (what a first frame gets)."""
+    ik.reset()
+    return ik.solve(target)
+
+
 def within_limits(ik: SharpaIK, q: np.ndarray) -> bool:
     return bool(np.all(q >= ik.model.lower) and np.all(q <= ik.model.upper))
 
@@ -29,7 +35,7 @@ def test_random_reachable_targets_cold_start(solver: SharpaIK) -> None:
     rng = np.random.default_rng(11)
     q_true = rng.uniform(solver.model.lower, solver.model.upper, (150, 22))
     targets = solver.model.tips(q_true)
-    q = np.array([solver.solve(t, solver.neutral) for t in targets])
+    q = np.array([cold(solver, t) for t in targets])
     err = tip_errors(solver, q, targets)
     assert err.mean() <= 0.3e-3 and np.percentile(err, 95) <= 0.5e-3
     assert within_limits(solver, q)
@@ -55,7 +61,7 @@ def test_target_poses_also_match_fingertip_directions(solver: SharpaIK) -> None:
     rng = np.random.default_rng(12)
     q_true = rng.uniform(solver.model.lower, solver.model.upper, (40, 22))
     poses = solver.model.fk(q_true)
-    q = np.array([solver.solve(p, solver.neutral) for p in poses])
+    q = np.array([cold(solver, p) for p in poses])
     err = tip_errors(solver, q, poses[:, :, :3, 3])
     assert err.mean() <= 0.3e-3 and np.percentile(err, 95) <= 0.5e-3
     dirs = solver.model.fk(q)[:, :, :3, 2]
@@ -108,7 +114,7 @@ def test_a_failed_solve_falls_back_to_ipopt_and_says_so(ik_cache: Path) -> None:
     cfg = load_config()
     ik = SharpaIK(config=replace(cfg, solver=replace(cfg.solver, max_iter=1)), cache_dir=ik_cache)
     target = ik.model.tips(np.clip(ik.model.upper * 0.8, ik.model.lower, ik.model.upper))
-    q = ik.solve(target, ik.neutral)
+    q = cold(ik, target)
     s = ik.status
     assert s.fallback and s.method == "ipopt" and s.success
     assert ik.counters.failures == 1 and ik.counters.fallbacks_failed == 0
@@ -117,7 +123,7 @@ def test_a_failed_solve_falls_back_to_ipopt_and_says_so(ik_cache: Path) -> None:
         config=replace(cfg, solver=replace(cfg.solver, max_iter=1, fallback=False)),
         cache_dir=ik_cache,
     )
-    no_fallback.solve(target, ik.neutral)
+    cold(no_fallback, target)
     assert not no_fallback.status.success and no_fallback.status.reason == "max_iter"
     assert not no_fallback.status.fallback and no_fallback.counters.failures == 1
 

@@ -1,6 +1,7 @@
 """Retargeting benchmark: our Gauss-Newton IK against ipopt on the same problem.
 
     python -m tools.bench.ik [--seconds 60] [--random 300] [--sqpmethod] [--vendor-urdf PATH]
+                             [--clip PATH] [--no-dex]
 
 Three target sets: `trajectory`, the robot's own fingertips along the scripted 30 Hz
 demonstration (reachable, warm-started frame to frame); `random`, the fingertips of random
@@ -10,17 +11,32 @@ reach). For each solver: ms per frame p50/p95/p99/max, frames per CPU-second, it
 failures (the first method did not converge) and fallbacks, fingertip and thumb-to-finger
 vector errors, coupling residuals and joint-limit violations, then the ipopt/ours ratios.
 Targets: p50 <= 0.25 ms, p99 <= 1 ms, >= 2000 frames/s per core offline.
+
+Then the real clip (`hand_motion/mediapipe_video_tips.npz` of the shared data beside the
+repository, or --clip): a real hand's fingertips at 30 Hz, both conversions, warm-started,
+our IK against dex-retargeting's position retargeting with its defaults when that is
+importable: fingertip error mean/p95, ms p50/p99, frames past a joint limit, frames with a
+joint step > 0.3 and > 0.5 rad (and > 0.5 rad where no target moved 5 mm), and the share of
+fingertip targets beyond the robot finger's reach.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 from uvta.ik import SharpaIK
 from uvta.ik.exo_fk import load_exo
+from uvta.ik.hand import DEFAULT_URDF, PREFIX, TIP_LINKS
 from uvta.sim.scene import Scene
+
+CLIP = (
+    Path(__file__).resolve().parents[2].parent
+    / "shared" / "data" / "hand_motion" / "mediapipe_video_tips.npz"
+)  # fmt: skip
+CLIP_SETS = ("tips_uniform", "tips_per_finger")
 
 
 def target_sets(ik: SharpaIK, seconds: float, n_random: int) -> dict[str, tuple[np.ndarray, bool]]:
@@ -54,7 +70,9 @@ def run(ik: SharpaIK, targets: np.ndarray, cold: bool) -> dict[str, float]:
     cpu0 = time.process_time()
     for k in range(n):
         t0 = time.perf_counter()
-        sol[k] = ik.solve(targets[k], ik.neutral if cold else None)
+        if cold:
+            ik.reset()
+        sol[k] = ik.solve(targets[k])
         ms[k] = (time.perf_counter() - t0) * 1e3
         s = ik.status
         iters[k], ok[k], fallback[k] = s.iterations, s.success and not s.fallback, s.fallback
@@ -101,6 +119,103 @@ def line(name: str, solver: str, r: dict[str, float]) -> str:
     )
 
 
+def clip_metrics(q: np.ndarray, tips: np.ndarray, ms: np.ndarray, ik: SharpaIK) -> dict:
+    """Smoothness, accuracy and timing of one solution sequence q (N, 22) for tips (N, 5, 3)."""
+    err = np.linalg.norm(ik.model.tips(q) - tips, axis=-1) * 1e3
+    step = np.abs(np.diff(q, axis=0)).max(axis=1)
+    still = np.linalg.norm(np.diff(tips, axis=0), axis=-1).max(axis=1) < 0.005
+    past = (q < ik.model.lower - 1e-6) | (q > ik.model.upper + 1e-6)
+    return {
+        "tip_mean": err.mean(),
+        "tip_p95": np.percentile(err, 95),
+        "p50": np.median(ms),
+        "p99": np.percentile(ms, 99),
+        "max": ms.max(),
+        "past_limit": int(np.any(past, axis=1).sum()),
+        "step03": int((step > 0.3).sum()),
+        "step05": int((step > 0.5).sum()),
+        "step05_still": int(((step > 0.5) & still).sum()),
+    }
+
+
+def run_clip_ours(ik: SharpaIK, tips: np.ndarray) -> tuple[dict, float]:
+    """Our IK warm-started along the clip; metrics and the share of targets out of reach."""
+    ik.reset()
+    q, ms, out = np.empty((len(tips), 22)), np.empty(len(tips)), np.empty((len(tips), 5))
+    for k, frame in enumerate(tips):
+        t0 = time.perf_counter()
+        q[k] = ik.solve(frame)
+        ms[k] = (time.perf_counter() - t0) * 1e3
+        out[k] = ik.status.out_of_reach
+    return clip_metrics(q, tips, ms, ik), float((out > 0.0).mean())
+
+
+def dex_retargeting(urdf: Path, low_pass: bool) -> object | None:
+    """dex-retargeting's position retargeting of the fingertips, if importable: its defaults,
+    with or without its output low-pass filter (alpha 0.1 by default)."""
+    try:
+        from dex_retargeting.retargeting_config import RetargetingConfig
+    except ImportError:
+        return None
+    cfg = RetargetingConfig(
+        type="position",
+        urdf_path=str(urdf),
+        target_link_names=[PREFIX + t for t in TIP_LINKS],
+        target_link_human_indices=np.arange(5),
+        **({} if low_pass else {"low_pass_alpha": -1.0}),
+    )
+    return cfg.build()
+
+
+def run_clip_dex(dex: object, ik: SharpaIK, tips: np.ndarray) -> dict:
+    """dex-retargeting along the clip, its joints put in our order."""
+    dex.reset()  # type: ignore[attr-defined]
+    names = list(dex.joint_names)  # type: ignore[attr-defined]
+    order = [names.index(n) for n in ik.model.file_joint_names]
+    q, ms = np.empty((len(tips), 22)), np.empty(len(tips))
+    for k, frame in enumerate(tips):
+        t0 = time.perf_counter()
+        qd = dex.retarget(frame)  # type: ignore[attr-defined]
+        ms[k] = (time.perf_counter() - t0) * 1e3
+        q[k] = np.asarray(qd)[order]
+    return clip_metrics(q, tips, ms, ik)
+
+
+CLIP_HEADER = (
+    f"{'set':<17}{'solver':<9}{'tip mean/p95 mm':>16}{'p50':>7}{'p99':>7}{'max':>7}"
+    f"{'>limit':>7}{'>0.3':>6}{'>0.5':>6}{'>0.5 still':>11}{'beyond reach':>13}"
+)
+
+
+def clip_line(name: str, solver: str, r: dict, beyond: float | None) -> str:
+    """One row of the clip table."""
+    reach = "" if beyond is None else f"{100 * beyond:12.1f}%"
+    return (
+        f"{name:<17}{solver:<9}"
+        + f"{r['tip_mean']:.2f}/{r['tip_p95']:.2f}".rjust(16)
+        + f"{r['p50']:7.3f}{r['p99']:7.3f}{r['max']:7.1f}{r['past_limit']:7d}"
+        f"{r['step03']:6d}{r['step05']:6d}{r['step05_still']:11d}{reach}"
+    )
+
+
+def bench_clip(ik: SharpaIK, path: Path, use_dex: bool, urdf: Path) -> None:
+    """The real-clip table: ours (and dex-retargeting) on both conversions."""
+    data = np.load(path)
+    dex = {}
+    if use_dex and dex_retargeting(urdf, True) is not None:
+        dex = {"dex": dex_retargeting(urdf, True), "dex-nolp": dex_retargeting(urdf, False)}
+    print(f"\nreal clip {path.name}: {len(data[CLIP_SETS[0]])} frames at 30 Hz")
+    if use_dex and not dex:
+        print("  (dex-retargeting is not importable: ours only)")
+    print(CLIP_HEADER)
+    for name in CLIP_SETS:
+        tips = np.asarray(data[name], dtype=np.float64)
+        r, beyond = run_clip_ours(ik, tips)
+        print(clip_line(name, "ours", r, beyond))
+        for label, solver in dex.items():
+            print(clip_line(name, label, run_clip_dex(solver, ik, tips), None))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print the table and the ratios."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -108,11 +223,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--random", type=int, default=300, help="number of random joint vectors")
     ap.add_argument("--sqpmethod", action="store_true", help="also CasADi's nlpsol sqpmethod")
     ap.add_argument("--vendor-urdf", help="hand URDF to use instead of the project's")
+    ap.add_argument("--clip", type=Path, default=CLIP, help="real fingertip clip (.npz)")
+    ap.add_argument("--no-dex", action="store_true", help="skip dex-retargeting on the clip")
+    ap.add_argument("--clip-only", action="store_true", help="only the real-clip table")
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
     ours = SharpaIK(args.vendor_urdf)
     print(f"built in {time.perf_counter() - t0:.2f} s, compiled step: {ours.compiled}")
+    urdf = Path(args.vendor_urdf) if args.vendor_urdf else DEFAULT_URDF
+    if args.clip_only:
+        if not args.clip.exists():
+            ap.error(f"no real clip at {args.clip}; give --clip PATH")
+        bench_clip(ours, args.clip, not args.no_dex, urdf)
+        return
     solvers = {"gn": ours, "ipopt": SharpaIK(args.vendor_urdf, method="ipopt")}
     if args.sqpmethod:
         solvers["sqpmethod"] = SharpaIK(args.vendor_urdf, method="sqpmethod")
@@ -138,6 +262,10 @@ def main(argv: list[str] | None = None) -> None:
         f"{'ok' if traj['p99'] <= 1.0 else 'MISSED'}; {traj['fps_cpu']:.0f} >= 2000 frames/s "
         f"{'ok' if traj['fps_cpu'] >= 2000 else 'MISSED'}"
     )
+    if args.clip.exists():
+        bench_clip(ours, args.clip, not args.no_dex, urdf)
+    else:
+        print(f"\nno real clip at {args.clip}: skipped (give --clip PATH)")
 
 
 if __name__ == "__main__":
