@@ -1,8 +1,10 @@
 """Online retargeting during capture: exo angles -> fingertips -> 22 Sharpa joints.
 
 The recorder's writer thread hands each exoskeleton sample to `OnlineRetargeter.submit`,
-which only keeps the newest one; a worker thread runs the exo FK and the IK on it and queues
-the results, which the writer thread collects with `drain()` and writes as derived channels.
+which only keeps the newest one; a worker thread runs the exo FK and the IK on it (fingertip
+poses: positions and directions, the time since the last solved sample scaling the IK's
+temporal term and rate limit) and queues the results, which the writer thread collects with
+`drain()` and writes as derived channels.
 So the IK never holds up recording: when it cannot keep up with the encoder rate it skips
 samples (counted), and the raw encoders are in the file anyway for offline retargeting.
 """
@@ -85,6 +87,8 @@ class OnlineRetargeter:
     def _run(self) -> None:
         t_cpu = time.thread_time()
         next_t = time.monotonic()
+        last_ns: int | None = None
+        self._ik.reset()  # a new stream: the first sample starts cold, not from a stale posture
         while True:
             wait = next_t - time.monotonic()
             if wait > 0:
@@ -98,10 +102,18 @@ class OnlineRetargeter:
                 sample, capture_ns = self._latest  # type: ignore[misc]
                 self._latest = None
             poses = self._exo.fingertip_poses(sample.payload.angles)
-            q = self._ik.solve(poses[:, :3, 3])
+            q = self._ik.solve(poses, dt=frame_dt(last_ns, capture_ns))
+            last_ns = capture_ns
             self._out.append(Retargeted(capture_ns, sample.seq, poses, q, self._ik.status))
             self.solved += 1
             self.cpu_s = time.thread_time() - t_cpu
+
+
+def frame_dt(last_ns: int | None, now_ns: int) -> float | None:
+    """Seconds between two solved samples for the IK (None: the IK's default frame time)."""
+    if last_ns is None or now_ns <= last_ns:
+        return None
+    return min((now_ns - last_ns) * 1e-9, 1.0)  # after a long gap the old posture counts little
 
 
 def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any]]:
@@ -125,6 +137,8 @@ def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any
         iterations=int(st.iterations),
         tip_error_m=[float(v) for v in st.tip_error],
         solve_time_s=float(st.time_s),
+        out_of_reach_m=[float(v) for v in st.out_of_reach],
+        direction_error_rad=[float(v) for v in st.direction_error],
     )
     set_time(joints.timestamp, r.capture_ns)
     return [(FINGERTIPS, tips), (SHARPA_JOINTS, joints)]

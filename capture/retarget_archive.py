@@ -1,11 +1,11 @@
 """`uvta-retarget`: recompute the derived hand channels of archived episodes.
 
-Every `/exo/encoders` sample is run through the exoskeleton FK and the Sharpa IK again (for
-example after a new exo model or calibration), and `/hand/fingertips` and
-`/hand/sharpa/joints` are replaced; every other message, the metadata and the attachments are
-copied unchanged. Episodes run in parallel processes; within one the IK warm-starts from frame
-to frame. Each file is rewritten next to itself and replaces the original only once complete
-and fsynced, so an interrupted run leaves every episode whole.
+Every `/exo/encoders` sample is run through the exoskeleton FK and the Sharpa IK again
+(fingertip poses, as online; for example after a new exo model or calibration), and
+`/hand/fingertips` and `/hand/sharpa/joints` are replaced; every other message, the metadata
+and the attachments are copied unchanged. Episodes run in parallel processes; within one the
+IK warm-starts from frame to frame. Each file is rewritten next to itself and replaces the
+original only once complete and fsynced, so an interrupted run leaves every episode whole.
 """
 
 from __future__ import annotations
@@ -17,7 +17,14 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, Retargeted, messages
+from uvta.capture.retarget import (
+    DERIVED_METADATA,
+    FINGERTIPS,
+    SHARPA_JOINTS,
+    Retargeted,
+    frame_dt,
+    messages,
+)
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, open_episode
@@ -38,6 +45,7 @@ def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None 
     tmp.unlink(missing_ok=True)
     w = EpisodeWriter(tmp)
     solved = 0
+    last_ns: int | None = None
     try:
         for name, data in ep.metadata.items():
             w.add_metadata(name, data)
@@ -60,7 +68,8 @@ def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None 
             w.write(m.topic, m.message, m.log_time_ns, m.publish_time_ns)
             if m.topic == EXO:
                 poses = exo.fingertip_poses(list(m.message.angles))
-                q = ik.solve(poses[:, :3, 3])
+                q = ik.solve(poses, dt=frame_dt(last_ns, m.publish_time_ns))
+                last_ns = m.publish_time_ns
                 r = Retargeted(m.publish_time_ns, m.message.seq, poses, q, ik.status)
                 for topic, msg in messages(r, ik.joint_names):
                     w.write(topic, msg, m.log_time_ns, m.publish_time_ns)

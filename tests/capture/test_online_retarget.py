@@ -4,7 +4,13 @@ import time
 
 import numpy as np
 import pytest
-from uvta.capture.retarget import FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter, messages
+from uvta.capture.retarget import (
+    FINGERTIPS,
+    SHARPA_JOINTS,
+    OnlineRetargeter,
+    frame_dt,
+    messages,
+)
 from uvta.drivers.base import ExoReading, Sample
 from uvta.sim.scene import Scene
 
@@ -61,3 +67,39 @@ def test_messages_carry_names_positions_and_status(ik_and_exo) -> None:
     assert list(joints.names) == list(ik.joint_names) and len(joints.positions) == 22
     assert joints.source_seq == 7 and joints.timestamp.nanos == 123
     assert joints.iterations >= 0 and len(joints.tip_error_m) == 5
+
+
+def test_fingertip_directions_reach_the_ik_and_the_message(ik_and_exo) -> None:
+    ik, exo = ik_and_exo
+    r = OnlineRetargeter(exo, ik)
+    q = Scene().joints(3.0)
+    r.submit(Sample("exo", 8, None, 0, ExoReading(q, np.zeros(22, np.uint16), 1)), 456)
+    deadline = time.monotonic() + 10
+    out = []
+    while not out and time.monotonic() < deadline:
+        out = r.drain()
+        time.sleep(0.01)
+    r.close()
+    _, joints = messages(out[0], ik.joint_names)[1]
+    assert len(joints.out_of_reach_m) == 5 and min(joints.out_of_reach_m) >= 0.0
+    # The reported angles are those between the solution's fingertip z axes (the hand
+    # model's own FK) and the exo's: nonzero, so the IK was given the directions.
+    z_robot = ik.model.fk(np.array(joints.positions))[:, :3, 2]
+    z_exo = exo.fingertip_poses(q)[:, :3, 2]
+    angle = np.arccos(np.clip(np.sum(z_robot * z_exo, axis=-1), -1.0, 1.0))
+    assert np.allclose(joints.direction_error_rad, angle, atol=1e-6)
+    assert angle.max() > 1e-3
+    # Position wins: the tips stay where the position-only solve puts them, within 1 mm.
+    ik.reset()
+    q_pos = ik.solve(exo.fingertip_poses(q)[:, :3, 3])
+    tips = exo.fingertip_poses(q)[:, :3, 3]
+    err_pos = np.linalg.norm(ik.model.tips(q_pos) - tips, axis=-1)
+    err_pose = np.linalg.norm(ik.model.tips(np.array(joints.positions)) - tips, axis=-1)
+    assert np.all(err_pose <= err_pos + 1e-3)
+
+
+def test_frame_dt_between_solved_samples() -> None:
+    assert frame_dt(None, 5) is None
+    assert frame_dt(10, 10) is None  # no time passed: the IK's own frame time
+    assert frame_dt(0, 10_000_000) == pytest.approx(0.01)
+    assert frame_dt(0, 5_000_000_000) == 1.0  # a long gap counts as one second

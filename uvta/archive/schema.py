@@ -57,6 +57,9 @@ _MESSAGES: dict[str, list[tuple[str, int, int, int, str]]] = {
         ("iterations", 8, F.TYPE_UINT32, _OPT, ""),
         ("tip_error_m", 9, F.TYPE_DOUBLE, _REP, ""),  # per fingertip, thumb..little
         ("solve_time_s", 10, F.TYPE_DOUBLE, _OPT, ""),
+        # per fingertip: how far the target lies beyond the robot finger's reach (0 within)
+        ("out_of_reach_m", 11, F.TYPE_DOUBLE, _REP, ""),
+        ("direction_error_rad", 12, F.TYPE_DOUBLE, _REP, ""),  # fingertip z axis to target's
     ],
     "KeyValue": [
         ("key", 1, F.TYPE_STRING, _OPT, ""),
