@@ -30,7 +30,8 @@ from uvta.ik.symbolic import fingertip_frames
 
 N_PARAMS = 15 + 15 + 1 + 22 + 1
 MM = 1000.0  # residuals in millimetres
-REACH_SAMPLES = 20000  # random postures per finger that measure its reach
+REACH_SAMPLES = 4000  # random postures that measure each finger's reach...
+REACH_CLIMB = 150  # ...and the hill-climbing steps that refine the farthest
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,22 @@ class Reach:
 
 
 def measure_reach(model: HandModel, seed: int = 0) -> Reach:
-    """The reach balls of `model`: straight fingers and random postures within the limits."""
+    """The reach balls of `model`: the farthest fingertip of random postures within the
+    limits and the straight fingers, then climbed to the farthest nearby posture."""
     rng = np.random.default_rng(seed)
-    q = rng.uniform(model.lower, model.upper, (REACH_SAMPLES, len(model.joint_names)))
-    straight = np.clip(np.zeros(len(model.joint_names)), model.lower, model.upper)
-    tips = model.tips(np.vstack([q, straight]))
+    n = len(model.joint_names)
     base = np.array([chain[0].origin[:3, 3] for chain in model.chains])
-    radius = np.linalg.norm(tips - base, axis=-1).max(axis=0)
+    q = rng.uniform(model.lower, model.upper, (REACH_SAMPLES, n))
+    q = np.vstack([q, np.clip(np.zeros(n), model.lower, model.upper)])
+    dist = np.linalg.norm(model.tips(q) - base, axis=-1)  # (samples, 5)
+    best = q[np.argmax(dist, axis=0)]  # (5, 22): finger f's farthest posture in row f
+    radius = dist.max(axis=0)
+    rows = np.arange(5)
+    for scale in np.geomspace(0.2, 1e-4, REACH_CLIMB):  # random-restart-free hill climb
+        trial = np.clip(best + rng.normal(0.0, scale, best.shape), model.lower, model.upper)
+        d = np.linalg.norm(model.tips(trial)[rows, rows] - base, axis=-1)
+        better = d > radius
+        best[better], radius[better] = trial[better], d[better]
     return Reach(base, radius)
 
 

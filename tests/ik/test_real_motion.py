@@ -1,0 +1,110 @@
+"""SharpaIK on a real hand's motion: smooth, within limits and rate, reach reported honestly.
+
+The clip is MediaPipe keypoints of a real hand video turned into palm-frame fingertip targets
+(../shared/data/hand_motion beside the repository, see its SOURCE.txt), tracker glitches
+included. The bounds below are the numbers this solver had to meet: the fingertip error p95
+of the solver before smoothing (23.58 mm uniform scale, 12.65 mm per-finger scale) plus
+10 %, and dex-retargeting's position retargeting (0.5.0, its defaults without the output
+low-pass filter) on the same targets: 5 and 7 frames with a joint step above 0.5 rad.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from uvta.ik import SharpaIK
+
+CLIP = (
+    Path(__file__).resolve().parents[2].parent
+    / "shared"
+    / "data"
+    / "hand_motion"
+    / "mediapipe_video_tips.npz"
+)
+TIP_P95_BEFORE = {"tips_uniform": 23.58e-3, "tips_per_finger": 12.65e-3}
+DEX_STEPS_OVER_HALF_RAD = {"tips_uniform": 5, "tips_per_finger": 7}
+
+
+@pytest.fixture(scope="module")
+def clip() -> dict[str, np.ndarray]:
+    if not CLIP.exists():
+        pytest.skip("the real hand clip is not in ../shared/data/hand_motion/ beside the repo")
+    data = np.load(CLIP)
+    return {k: np.asarray(data[k], dtype=np.float64) for k in TIP_P95_BEFORE}
+
+
+@pytest.fixture(scope="module")
+def solved(clip: dict[str, np.ndarray], solver: SharpaIK) -> dict[str, tuple]:
+    out = {}
+    for name, tips in clip.items():
+        solver.reset()
+        q, beyond, err = (
+            np.empty((len(tips), 22)),
+            np.empty((len(tips), 5)),
+            np.empty((len(tips), 5)),
+        )
+        for k, frame in enumerate(tips):
+            q[k] = solver.solve(frame)
+            beyond[k], err[k] = solver.status.out_of_reach, solver.status.tip_error
+        out[name] = (q, beyond, err)
+    return out
+
+
+@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
+def test_smooth_and_accurate_on_real_motion(
+    name: str, clip: dict, solved: dict, solver: SharpaIK
+) -> None:
+    tips, (q, _, _) = clip[name], solved[name]
+    step = np.abs(np.diff(q, axis=0)).max(axis=1)
+    still = np.linalg.norm(np.diff(tips, axis=0), axis=-1).max(axis=1) < 0.005
+    assert still.sum() > 300  # the clip has plenty of quiet frames to hold this on
+    assert not np.any(step[still] > 0.5)
+    assert (step > 0.5).sum() <= DEX_STEPS_OVER_HALF_RAD[name]
+    err = np.linalg.norm(solver.model.tips(q) - tips, axis=-1)
+    assert np.percentile(err, 95) <= 1.1 * TIP_P95_BEFORE[name]
+    assert np.all(q >= solver.model.lower) and np.all(q <= solver.model.upper)
+
+
+@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
+def test_rate_limit_holds_at_the_joint_velocity_limits(
+    name: str, solved: dict, solver: SharpaIK
+) -> None:
+    q = solved[name][0]
+    most = (
+        solver.config.solver.speed_limit * solver.model.velocity / solver.config.weights.frame_rate
+    )
+    assert np.all(np.abs(np.diff(q, axis=0)) <= most + 1e-9)
+
+
+@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
+def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
+    name: str, clip: dict, solved: dict, solver: SharpaIK
+) -> None:
+    tips, (_, beyond, err) = clip[name], solved[name]
+    # Recomputed here from the URDF chains: the distance of each target from its finger's
+    # first joint, against the longest reach scipy finds from straight and random postures.
+    base = np.array([chain[0].origin[:3, 3] for chain in solver.model.chains])
+    lo, hi = solver.model.lower, solver.model.upper
+    rng = np.random.default_rng(1)
+    radius = np.zeros(5)
+    for f, chain in enumerate(solver.model.chains):
+        joints = [s.joint for s in chain if s.joint >= 0]
+
+        def minus_reach(x: np.ndarray, f: int = f, joints: list = joints) -> float:
+            q = np.zeros(22)
+            q[joints] = x
+            return -float(np.linalg.norm(solver.model.tips(q)[f] - base[f]))
+
+        bounds = list(zip(lo[joints], hi[joints], strict=True))
+        for x0 in [
+            np.clip(0.0, lo[joints], hi[joints]),
+            *rng.uniform(lo[joints], hi[joints], (3, len(joints))),
+        ]:
+            res = minimize(minus_reach, x0, bounds=bounds, method="L-BFGS-B")
+            radius[f] = max(radius[f], -res.fun)
+    expected = np.maximum(np.linalg.norm(tips - base, axis=-1) - radius, 0.0)
+    assert np.allclose(beyond, expected, atol=0.1e-3)
+    assert 0.05 < (beyond > 0).mean() < 0.5  # the human's fingers are longer, at times
+    # No posture gets a fingertip closer than its reach ball allows.
+    assert np.all(err >= beyond - 1e-6)
