@@ -5,7 +5,10 @@ which only keeps the newest one; a worker thread runs the exo FK and the IK on i
 poses: positions and directions, the time since the last solved sample scaling the IK's
 temporal term and rate limit) and queues the results, which the writer thread collects with
 `drain()` and writes as derived channels.
-So the IK never holds up recording: when it cannot keep up with the encoder rate it skips
+
+A frame whose solve fails keeps the best posture found and hands ipopt the rest in a worker
+process (`SharpaIK.background_fallback`), so no frame waits longer than its own solve. So
+the IK never holds up recording: when it cannot keep up with the encoder rate it skips
 samples (counted), and the raw encoders are in the file anyway for offline retargeting.
 """
 
@@ -89,6 +92,8 @@ class OnlineRetargeter:
         next_t = time.monotonic()
         last_ns: int | None = None
         self._ik.reset()  # a new stream: the first sample starts cold, not from a stale posture
+        # A failed frame never waits for ipopt: it runs in a worker process meanwhile.
+        self._ik.background_fallback = True
         while True:
             wait = next_t - time.monotonic()
             if wait > 0:
@@ -98,6 +103,7 @@ class OnlineRetargeter:
                 while self._latest is None and not self._stop:
                     self._cond.wait()
                 if self._stop:
+                    self._ik.background_fallback = False
                     return
                 sample, capture_ns = self._latest  # type: ignore[misc]
                 self._latest = None

@@ -1,9 +1,12 @@
 """SharpaIK: fingertip targets in the palm frame -> the 22 Sharpa Wave joint angles.
 
 Per frame: a box-constrained Gauss-Newton (one compiled CasADi step per iteration, its QP
-solved by daqp or qrqp, see `uvta.ik.gauss_newton`) warm-started from the previous solution;
-when it fails, the same problem goes to ipopt and the status says so. Built once per (hand
-model, config). One instance serves one thread: it keeps its buffers and its last solution.
+solved by daqp or qrqp, see `uvta.ik.gauss_newton`) warm-started from the previous solution,
+within the joint limits and the rate limit; when it fails, the same problem goes to ipopt and
+the status says so. With `background_fallback` (online use) ipopt runs in a worker process
+instead: the frame keeps the Gauss-Newton posture at once, and a later frame starts from
+ipopt's answer if that is the better posture. Built once per (hand model, config). One
+instance serves one thread: it keeps its buffers and its last solution.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import uvta.ik.gauss_newton as gauss_newton
 from uvta.ik.config import RetargetConfig, load_config
+from uvta.ik.fallback import BackgroundFallback
 from uvta.ik.hand import HandModel, load_hand
 from uvta.ik.nlp import Nlp, build_nlp
 from uvta.ik.problem import Problem, build_problem, pack_params
@@ -54,6 +58,7 @@ class Counters:
     solves: int = 0
     failures: int = 0  # the first method failed
     fallbacks_failed: int = 0  # ipopt failed too
+    fallbacks_used: int = 0  # background answers a later frame started from
     iterations: int = 0
 
 
@@ -96,6 +101,9 @@ class SharpaIK:
         self.neutral = _neutral(self.model)
         self._last: np.ndarray | None = None
         self._beyond = np.zeros(5)
+        self._background: BackgroundFallback | None = None
+        self._generation = 0  # bumped by reset: background answers from before are stale
+        self._submitted = 0
         self.status: SolveStatus | None = None
         self.counters = Counters()
 
@@ -109,9 +117,32 @@ class SharpaIK:
         """Whether the per-frame step runs as compiled C."""
         return self._step.compiled
 
+    @property
+    def background_fallback(self) -> bool:
+        """Whether failed frames go to ipopt in a worker process instead of waiting for it."""
+        return self._background is not None
+
+    @background_fallback.setter
+    def background_fallback(self, on: bool) -> None:
+        if on and self._background is None and self.config.solver.fallback:
+            self._background = BackgroundFallback(self.model.path, self.config)
+        elif not on and self._background is not None:
+            self._background.close()
+            self._background = None
+
+    @property
+    def background(self) -> BackgroundFallback | None:
+        """The background fallback's worker, while `background_fallback` is on."""
+        return self._background
+
+    def close(self) -> None:
+        """Stop the background fallback's worker, if any."""
+        self.background_fallback = False
+
     def reset(self) -> None:
         """Forget the previous solution (the next solve starts from the neutral posture)."""
         self._last = None
+        self._generation += 1
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """Fingertip positions (5, 3), palm frame, metres, of the joint vector q (22,)."""
@@ -145,7 +176,7 @@ class SharpaIK:
         self._beyond = self.problem.reach.beyond(pos)
         self._bounds(q0, dt, cold)
         if self.method == "gn":
-            q = self._solve_gn(q0, t0)
+            q = self._solve_gn(self._start(q0), t0)
         else:
             q = self._solve_nlp(self.method, q0, params, False, t0)
         self._last = q
@@ -175,6 +206,29 @@ class SharpaIK:
             np.maximum(lb, q0 - most, out=lb)
             np.minimum(ub, q0 + most, out=ub)
 
+    def _start(self, q0: np.ndarray) -> np.ndarray:
+        """Where Gauss-Newton starts: q0, or a finished background answer when it is better."""
+        if self._background is None:
+            return q0
+        done = self._background.poll()
+        if done is None or self._submitted != self._generation:
+            return q0
+        if not done.success:
+            self.counters.fallbacks_failed += 1
+        lb, ub = self._step.inputs[2], self._step.inputs[3]
+        candidate = np.clip(done.q, lb, ub)
+        if self._objective(candidate) < self._objective(q0):
+            self.counters.fallbacks_used += 1
+            return candidate
+        return q0
+
+    def _objective(self, q: np.ndarray) -> float:
+        """0.5 |r|^2 at q for the packed parameters (one step evaluation)."""
+        self._step.inputs[0][:] = q
+        self._step.inputs[4][0] = self._stop.delta0
+        self._step()
+        return float(self._step.outputs[1][0])
+
     def _solve_gn(self, q0: np.ndarray, t0: float) -> np.ndarray:
         res = gauss_newton.solve(self._step, q0, self._stop)
         q = np.clip(res.q, self._step.inputs[2], self._step.inputs[3], out=res.q)
@@ -188,6 +242,14 @@ class SharpaIK:
         if not self.config.solver.fallback:
             return q
         first = self.status
+        if self._background is not None:  # this frame keeps its posture; ipopt works on
+            inputs = self._step.inputs
+            sent = self._background.submit(q, inputs[1], inputs[2], inputs[3])
+            if sent:
+                self._submitted = self._generation
+            later = "ipopt in the background" if sent else "ipopt busy"
+            self.status = first.replace(fallback=sent, reason=f"{res.reason}; {later}")
+            return q
         # From the Gauss-Newton end point: no worse than q0, and usually close.
         q_ip = self._solve_nlp("ipopt", q, self._step.inputs[1].copy(), True, t0)
         if self.status.success or self.status.objective < first.objective:

@@ -128,6 +128,47 @@ def test_a_failed_solve_falls_back_to_ipopt_and_says_so(ik_cache: Path) -> None:
     assert not no_fallback.status.fallback and no_fallback.counters.failures == 1
 
 
+def test_background_fallback_never_holds_a_frame(ik_cache: Path) -> None:
+    cfg = load_config()
+    one_step = replace(cfg, solver=replace(cfg.solver, max_iter=1))  # every solve fails
+    ik = SharpaIK(config=one_step, cache_dir=ik_cache)
+    no_fallback = replace(one_step, solver=replace(one_step.solver, fallback=False))
+    twin = SharpaIK(config=no_fallback, cache_dir=ik_cache)
+    ik.background_fallback = True
+    try:
+        target = ik.model.tips(np.clip(ik.model.upper * 0.8, ik.model.lower, ik.model.upper))
+        ik.reset()
+        twin.reset()
+        t0 = time.perf_counter()
+        q1 = ik.solve(target)
+        took = time.perf_counter() - t0
+        assert np.array_equal(q1, twin.solve(target))  # the frame keeps Gauss-Newton's posture
+        assert ik.status.fallback and ik.status.method == "gn" and not ik.status.success
+        assert "background" in ik.status.reason
+        # ipopt alone takes longer than that frame did (11-93 ms on bad frames).
+        ipopt = SharpaIK(config=one_step, method="ipopt", compile=False)
+        t0 = time.perf_counter()
+        ipopt.solve(target)
+        assert took < time.perf_counter() - t0
+        assert ik.background is not None and ik.background.wait(60.0)
+        # The next frame (a second later: no rate limit in the way) starts from ipopt's
+        # answer, and its one Gauss-Newton step lands on target.
+        q2, q2_twin = ik.solve(target, dt=1.0), twin.solve(target, dt=1.0)
+        assert ik.counters.fallbacks_used == 1 and ik.counters.fallbacks_failed == 0
+        assert tip_errors(ik, q2, target).max() < 0.5e-3
+        assert tip_errors(ik, q2_twin, target).max() > 2e-3  # without it, still far
+        # After reset an answer for the old stream is not used.
+        ik.reset()
+        ik.solve(target)
+        assert ik.background.wait(60.0)
+        ik.reset()
+        ik.solve(target)
+        assert ik.counters.fallbacks_used == 1
+    finally:
+        ik.close()
+    assert ik.background is None
+
+
 def test_interpreted_and_compiled_steps_agree(solver: SharpaIK) -> None:
     if not compiler_available():
         pytest.skip("no C compiler on PATH: only the interpreted step exists here")

@@ -1,0 +1,97 @@
+"""ipopt for failed Gauss-Newton frames in a worker process, so no frame waits for it.
+
+CasADi holds the GIL through an ipopt solve (11-93 ms measured on bad frames, more than a
+30 Hz frame), so a thread would stall the caller just the same: the fallback runs in its own
+process instead. The caller hands over a failed frame with `submit` (when the worker is idle)
+and picks the answer up with `poll` on a later frame, which then starts from it if it is the
+better posture. The worker builds the same problem from the same URDF and config.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+import numpy as np
+from uvta.ik.config import RetargetConfig
+
+
+@dataclass(frozen=True)
+class FallbackResult:
+    """What ipopt made of one submitted frame."""
+
+    q: np.ndarray  # (22,), within the frame's bounds
+    objective: float  # 0.5 |r|^2, mm^2, for the frame's targets
+    success: bool
+    reason: str  # ipopt's return status
+
+
+class BackgroundFallback:
+    """One worker process running ipopt on one frame at a time."""
+
+    def __init__(self, urdf: Path, config: RetargetConfig) -> None:
+        ctx = mp.get_context("spawn")  # no fork of a process that runs threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_worker, args=(child, str(urdf), config), name="ik-fallback", daemon=True
+        )
+        self._proc.start()
+        child.close()
+        self.busy = False
+
+    def submit(self, x0: np.ndarray, params: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """Hand a frame to the worker; False (and nothing sent) while it is still busy."""
+        if self.busy:
+            return False
+        self._conn.send((x0.copy(), params.copy(), lb.copy(), ub.copy()))
+        self.busy = True
+        return True
+
+    def poll(self) -> FallbackResult | None:
+        """The finished answer, if there is one; never waits."""
+        if not self.busy or not self._conn.poll():
+            return None
+        self.busy = False
+        q, f, success, reason = self._conn.recv()
+        return FallbackResult(np.asarray(q), float(f), bool(success), str(reason))
+
+    def wait(self, timeout: float) -> bool:
+        """Whether an answer is ready within `timeout` seconds (it stays for `poll`)."""
+        return self.busy and self._conn.poll(timeout)
+
+    def close(self) -> None:
+        """Stop the worker."""
+        with contextlib.suppress(OSError):  # the worker is gone already
+            self._conn.send(None)
+        self._proc.join(timeout=5)
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._conn.close()
+
+
+def _worker(conn: Connection, urdf: str, config: RetargetConfig) -> None:
+    with contextlib.suppress(OSError):
+        os.nice(10)  # a rescue, not the main work: the capture threads come first
+    from uvta.ik.hand import load_hand
+    from uvta.ik.nlp import build_nlp
+    from uvta.ik.problem import build_problem
+
+    nlp = build_nlp(build_problem(load_hand(urdf), config), "ipopt", config.solver)
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        x0, params, lb, ub = job
+        sol = nlp.solver(x0=x0, p=params, lbx=lb, ubx=ub)
+        stats = nlp.solver.stats()
+        q = np.clip(np.asarray(sol["x"]).ravel(), lb, ub)
+        conn.send(
+            (q, float(sol["f"]), bool(stats.get("success", False)), stats.get("return_status", ""))
+        )
