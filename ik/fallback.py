@@ -12,8 +12,10 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import threading
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 import numpy as np
@@ -31,21 +33,41 @@ class FallbackResult:
 
 
 class BackgroundFallback:
-    """One worker process running ipopt on one frame at a time."""
+    """One worker process running ipopt on one frame at a time.
+
+    The process starts on the first `submit` (or `start`), from a short-lived thread, so
+    neither a stream without failures nor the failing frame pays for it; a frame that
+    fails while it is starting is not handed over.
+    """
 
     def __init__(self, urdf: Path, config: RetargetConfig) -> None:
-        ctx = mp.get_context("spawn")  # no fork of a process that runs threads
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_worker, args=(child, str(urdf), config), name="ik-fallback", daemon=True
-        )
-        self._proc.start()
-        child.close()
+        self._args = (str(urdf), config)
+        self._conn: Connection | None = None
+        self._proc: BaseProcess | None = None
+        self._starter: threading.Thread | None = None
         self.busy = False
 
+    def start(self, wait: bool = False) -> None:
+        """Start the worker (once); with `wait`, return when it has been started."""
+        if self._starter is None:
+            self._starter = threading.Thread(target=self._spawn, name="ik-fallback", daemon=True)
+            self._starter.start()
+        if wait:
+            self._starter.join()
+
+    def _spawn(self) -> None:
+        ctx = mp.get_context("spawn")  # no fork of a process that runs threads
+        conn, child = ctx.Pipe()
+        proc = ctx.Process(target=_worker, args=(child, *self._args), daemon=True)
+        proc.start()
+        child.close()
+        self._proc = proc
+        self._conn = conn  # last: from here on `submit` uses it
+
     def submit(self, x0: np.ndarray, params: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
-        """Hand a frame to the worker; False (and nothing sent) while it is still busy."""
-        if self.busy:
+        """Hand a frame to the worker; False (nothing sent) while it starts or is busy."""
+        self.start()
+        if self.busy or self._conn is None:
             return False
         self._conn.send((x0.copy(), params.copy(), lb.copy(), ub.copy()))
         self.busy = True
@@ -53,7 +75,7 @@ class BackgroundFallback:
 
     def poll(self) -> FallbackResult | None:
         """The finished answer, if there is one; never waits."""
-        if not self.busy or not self._conn.poll():
+        if not self.busy or self._conn is None or not self._conn.poll():
             return None
         self.busy = False
         q, f, success, reason = self._conn.recv()
@@ -61,16 +83,21 @@ class BackgroundFallback:
 
     def wait(self, timeout: float) -> bool:
         """Whether an answer is ready within `timeout` seconds (it stays for `poll`)."""
-        return self.busy and self._conn.poll(timeout)
+        return self.busy and self._conn is not None and self._conn.poll(timeout)
 
     def close(self) -> None:
         """Stop the worker."""
+        if self._starter is not None:
+            self._starter.join()
+        if self._conn is None or self._proc is None:
+            return
         with contextlib.suppress(OSError):  # the worker is gone already
             self._conn.send(None)
         self._proc.join(timeout=5)
         if self._proc.is_alive():
             self._proc.terminate()
         self._conn.close()
+        self._conn = None
 
 
 def _worker(conn: Connection, urdf: str, config: RetargetConfig) -> None:

@@ -247,7 +247,7 @@ class SharpaIK:
             sent = self._background.submit(q, inputs[1], inputs[2], inputs[3])
             if sent:
                 self._submitted = self._generation
-            later = "ipopt in the background" if sent else "ipopt busy"
+            later = "ipopt in the background" if sent else "ipopt busy or starting"
             self.status = first.replace(fallback=sent, reason=f"{res.reason}; {later}")
             return q
         # From the Gauss-Newton end point: no worse than q0, and usually close.

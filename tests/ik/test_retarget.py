@@ -135,6 +135,8 @@ def test_background_fallback_never_holds_a_frame(ik_cache: Path) -> None:
     no_fallback = replace(one_step, solver=replace(one_step.solver, fallback=False))
     twin = SharpaIK(config=no_fallback, cache_dir=ik_cache)
     ik.background_fallback = True
+    assert ik.background is not None
+    ik.background.start(wait=True)  # as after the first failure of a stream
     try:
         target = ik.model.tips(np.clip(ik.model.upper * 0.8, ik.model.lower, ik.model.upper))
         ik.reset()
@@ -150,7 +152,7 @@ def test_background_fallback_never_holds_a_frame(ik_cache: Path) -> None:
         t0 = time.perf_counter()
         ipopt.solve(target)
         assert took < time.perf_counter() - t0
-        assert ik.background is not None and ik.background.wait(60.0)
+        assert ik.background.wait(60.0)
         # The next frame (a second later: no rate limit in the way) starts from ipopt's
         # answer, and its one Gauss-Newton step lands on target.
         q2, q2_twin = ik.solve(target, dt=1.0), twin.solve(target, dt=1.0)

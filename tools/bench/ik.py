@@ -139,7 +139,9 @@ def clip_metrics(q: np.ndarray, tips: np.ndarray, ms: np.ndarray, ik: SharpaIK) 
 
 
 def run_clip_ours(ik: SharpaIK, tips: np.ndarray) -> tuple[dict, float]:
-    """Our IK warm-started along the clip; metrics and the share of targets out of reach."""
+    """Our IK warm-started along the clip as online (fallbacks in the background); metrics
+    and the share of targets out of reach."""
+    ik.background_fallback = True
     ik.reset()
     q, ms, out = np.empty((len(tips), 22)), np.empty(len(tips)), np.empty((len(tips), 5))
     for k, frame in enumerate(tips):
@@ -147,6 +149,7 @@ def run_clip_ours(ik: SharpaIK, tips: np.ndarray) -> tuple[dict, float]:
         q[k] = ik.solve(frame)
         ms[k] = (time.perf_counter() - t0) * 1e3
         out[k] = ik.status.out_of_reach
+    ik.background_fallback = False
     return clip_metrics(q, tips, ms, ik), float((out > 0.0).mean())
 
 
