@@ -1,7 +1,7 @@
 """Retargeting benchmark: our Gauss-Newton IK against ipopt on the same problem.
 
     python -m tools.bench.ik [--seconds 60] [--random 300] [--sqpmethod] [--vendor-urdf PATH]
-                             [--clip PATH] [--no-dex]
+                             [--clip PATH] [--no-dex] [--clip-only]
 
 Three target sets: `trajectory`, the robot's own fingertips along the scripted 30 Hz
 demonstration (reachable, warm-started frame to frame); `random`, the fingertips of random
@@ -13,11 +13,13 @@ vector errors, coupling residuals and joint-limit violations, then the ipopt/our
 Targets: p50 <= 0.25 ms, p99 <= 1 ms, >= 2000 frames/s per core offline.
 
 Then the real clip (`hand_motion/mediapipe_video_tips.npz` of the shared data beside the
-repository, or --clip): a real hand's fingertips at 30 Hz, both conversions, warm-started,
-our IK against dex-retargeting's position retargeting with its defaults when that is
-importable: fingertip error mean/p95, ms p50/p99, frames past a joint limit, frames with a
-joint step > 0.3 and > 0.5 rad (and > 0.5 rad where no target moved 5 mm), and the share of
-fingertip targets beyond the robot finger's reach.
+repository, or --clip): a real hand's fingertips at 30 Hz, both conversions, warm-started as
+online (fallbacks in the background), against dex-retargeting's position retargeting (its
+defaults, with and without its output low-pass filter) when that is importable: fingertip
+error mean/p95, ms per frame p50/p99/max (wall) and the p99 of thread CPU time (what p99 is
+when other processes do not take the cores), Gauss-Newton failures, frames past a joint
+limit, frames with a joint step > 0.3 and > 0.5 rad (and > 0.5 rad where no target moved
+5 mm), and the share of fingertip targets beyond the robot finger's reach.
 """
 
 from __future__ import annotations
@@ -119,8 +121,11 @@ def line(name: str, solver: str, r: dict[str, float]) -> str:
     )
 
 
-def clip_metrics(q: np.ndarray, tips: np.ndarray, ms: np.ndarray, ik: SharpaIK) -> dict:
-    """Smoothness, accuracy and timing of one solution sequence q (N, 22) for tips (N, 5, 3)."""
+def clip_metrics(
+    q: np.ndarray, tips: np.ndarray, ms: np.ndarray, cpu_ms: np.ndarray, ik: SharpaIK
+) -> dict:
+    """Smoothness, accuracy and timing (wall and thread CPU ms per frame) of one solution
+    sequence q (N, 22) for tips (N, 5, 3)."""
     err = np.linalg.norm(ik.model.tips(q) - tips, axis=-1) * 1e3
     step = np.abs(np.diff(q, axis=0)).max(axis=1)
     still = np.linalg.norm(np.diff(tips, axis=0), axis=-1).max(axis=1) < 0.005
@@ -131,6 +136,7 @@ def clip_metrics(q: np.ndarray, tips: np.ndarray, ms: np.ndarray, ik: SharpaIK) 
         "p50": np.median(ms),
         "p99": np.percentile(ms, 99),
         "max": ms.max(),
+        "cpu_p99": np.percentile(cpu_ms, 99),
         "past_limit": int(np.any(past, axis=1).sum()),
         "step03": int((step > 0.3).sum()),
         "step05": int((step > 0.5).sum()),
@@ -143,14 +149,18 @@ def run_clip_ours(ik: SharpaIK, tips: np.ndarray) -> tuple[dict, float]:
     and the share of targets out of reach."""
     ik.background_fallback = True
     ik.reset()
-    q, ms, out = np.empty((len(tips), 22)), np.empty(len(tips)), np.empty((len(tips), 5))
+    q, out = np.empty((len(tips), 22)), np.empty((len(tips), 5))
+    ms, cpu = np.empty(len(tips)), np.empty(len(tips))
+    failures = ik.counters.failures
     for k, frame in enumerate(tips):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         q[k] = ik.solve(frame)
-        ms[k] = (time.perf_counter() - t0) * 1e3
+        ms[k], cpu[k] = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         out[k] = ik.status.out_of_reach
     ik.background_fallback = False
-    return clip_metrics(q, tips, ms, ik), float((out > 0.0).mean())
+    r = clip_metrics(q, tips, ms, cpu, ik)
+    r["failures"] = ik.counters.failures - failures
+    return r, float((out > 0.0).mean())
 
 
 def dex_retargeting(urdf: Path, low_pass: bool) -> object | None:
@@ -175,18 +185,18 @@ def run_clip_dex(dex: object, ik: SharpaIK, tips: np.ndarray) -> dict:
     dex.reset()  # type: ignore[attr-defined]
     names = list(dex.joint_names)  # type: ignore[attr-defined]
     order = [names.index(n) for n in ik.model.file_joint_names]
-    q, ms = np.empty((len(tips), 22)), np.empty(len(tips))
+    q, ms, cpu = np.empty((len(tips), 22)), np.empty(len(tips)), np.empty(len(tips))
     for k, frame in enumerate(tips):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         qd = dex.retarget(frame)  # type: ignore[attr-defined]
-        ms[k] = (time.perf_counter() - t0) * 1e3
+        ms[k], cpu[k] = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         q[k] = np.asarray(qd)[order]
-    return clip_metrics(q, tips, ms, ik)
+    return clip_metrics(q, tips, ms, cpu, ik)
 
 
 CLIP_HEADER = (
-    f"{'set':<17}{'solver':<9}{'tip mean/p95 mm':>16}{'p50':>7}{'p99':>7}{'max':>7}"
-    f"{'>limit':>7}{'>0.3':>6}{'>0.5':>6}{'>0.5 still':>11}{'beyond reach':>13}"
+    f"{'set':<17}{'solver':<9}{'tip mean/p95 mm':>16}{'p50':>7}{'p99':>8}{'max':>8}{'cpu p99':>8}"
+    f"{'fails':>6}{'>limit':>7}{'>0.3':>6}{'>0.5':>6}{'>0.5 still':>11}{'beyond reach':>13}"
 )
 
 
@@ -196,7 +206,9 @@ def clip_line(name: str, solver: str, r: dict, beyond: float | None) -> str:
     return (
         f"{name:<17}{solver:<9}"
         + f"{r['tip_mean']:.2f}/{r['tip_p95']:.2f}".rjust(16)
-        + f"{r['p50']:7.3f}{r['p99']:7.3f}{r['max']:7.1f}{r['past_limit']:7d}"
+        + f"{r['p50']:7.3f}{r['p99']:8.3f}{r['max']:8.1f}{r['cpu_p99']:8.3f}"
+        + (f"{r['failures']:6d}" if "failures" in r else f"{'':6}")
+        + f"{r['past_limit']:7d}"
         f"{r['step03']:6d}{r['step05']:6d}{r['step05_still']:11d}{reach}"
     )
 
