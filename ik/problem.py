@@ -50,6 +50,13 @@ class Reach:
         """(5,) m: how far each target (5, 3) lies beyond its finger's reach (0 within)."""
         return np.maximum(np.linalg.norm(tips - self.base, axis=-1) - self.radius, 0.0)
 
+    def beyond_sx(self, tips: ca.SX) -> list[ca.SX]:
+        """`beyond` of targets (3, 5) as CasADi expressions, one per finger."""
+        return [
+            ca.fmax(ca.norm_2(tips[:, f] - ca.DM(self.base[f])) - self.radius[f], 0.0)
+            for f in range(5)
+        ]
+
     def clamp(self, tips: ca.SX) -> ca.SX:
         """Targets (3, 5) moved towards their finger's base onto the reach ball when outside."""
         cols = []
@@ -89,7 +96,7 @@ class Problem:
     p: ca.SX  # (N_PARAMS,) parameters
     residual: ca.SX  # (m,) stacked weighted residuals
     blocks: dict[str, slice]  # which rows of `residual` belong to which term
-    diagnostics: ca.SX  # unweighted errors, laid out as `Diagnostics.split` reads them
+    diagnostics: ca.SX  # unweighted errors: tips, vectors, directions, couplings, reach
     lower: np.ndarray
     upper: np.ndarray
     reach: Reach
@@ -175,6 +182,7 @@ def build_problem(model: HandModel, config: RetargetConfig) -> Problem:
     chord = [ca.fmin(ca.norm_2(frames[f][1][:, 2] - target_dir[:, f]), 2.0) for f in range(5)]
     diag += [dir_on * 2.0 * ca.asin(0.5 * c) for c in chord]
     diag += coupling
+    diag += reach.beyond_sx(target)
 
     blocks = {}
     start = 0

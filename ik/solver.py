@@ -100,7 +100,6 @@ class SharpaIK:
         self._nlps: dict[str, Nlp] = {}
         self.neutral = _neutral(self.model)
         self._last: np.ndarray | None = None
-        self._beyond = np.zeros(5)
         self._background: BackgroundFallback | None = None
         self._generation = 0  # bumped by reset: background answers from before are stale
         self._submitted = 0
@@ -173,7 +172,6 @@ class SharpaIK:
         q0 = np.clip(ref, self.model.lower, self.model.upper)
         params = self._step.inputs[1]
         pack_params(pos, dirs, q0, self.config.weights.temporal(dt), out=params)
-        self._beyond = self.problem.reach.beyond(pos)
         self._bounds(q0, dt, cold)
         if self.method == "gn":
             q = self._solve_gn(self._start(q0), t0)
@@ -198,13 +196,15 @@ class SharpaIK:
     def _bounds(self, q0: np.ndarray, dt: float | None, cold: bool) -> None:
         """This frame's box: the joint limits, within the rate limit of q0 when warm."""
         lb, ub = self._step.inputs[2], self._step.inputs[3]
-        lb[:], ub[:] = self.model.lower, self.model.upper
         frac = self.config.solver.speed_limit
         if frac > 0.0 and not cold:
-            step = self.config.weights.frame_dt if dt is None else dt
-            most = frac * self.model.velocity * step
-            np.maximum(lb, q0 - most, out=lb)
-            np.minimum(ub, q0 + most, out=ub)
+            most = (
+                frac * (self.config.weights.frame_dt if dt is None else dt)
+            ) * self.model.velocity
+            np.maximum(self.model.lower, q0 - most, out=lb)
+            np.minimum(self.model.upper, q0 + most, out=ub)
+        else:
+            lb[:], ub[:] = self.model.lower, self.model.upper
 
     def _start(self, q0: np.ndarray) -> np.ndarray:
         """Where Gauss-Newton starts: q0, or a finished background answer when it is better."""
@@ -306,7 +306,7 @@ class SharpaIK:
             vector_error=diag[5:9].copy(),
             direction_error=diag[9:14].copy(),
             coupling=diag[14 : 14 + k].copy(),
-            out_of_reach=self._beyond.copy(),
+            out_of_reach=diag[14 + k : 19 + k].copy(),
         )
 
 
