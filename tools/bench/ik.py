@@ -16,8 +16,8 @@ Then the real clip (`hand_motion/mediapipe_video_tips.npz` of the shared data be
 repository, or --clip): a real hand's fingertips at 30 Hz, both conversions, warm-started as
 online (fallbacks in the background), against dex-retargeting's position retargeting (its
 defaults, with and without its output low-pass filter) when that is importable: fingertip
-error mean/p95, ms per frame p50/p99/max (wall) and the p99 of thread CPU time (what p99 is
-when other processes do not take the cores), Gauss-Newton failures, frames past a joint
+error mean/p95, ms per frame p50/p99/max (wall) and p50/p99 of thread CPU time (what they
+are when other processes do not take the cores), Gauss-Newton failures, frames past a joint
 limit, frames with a joint step > 0.3 and > 0.5 rad (and > 0.5 rad where no target moved
 5 mm), and the share of fingertip targets beyond the robot finger's reach.
 """
@@ -136,6 +136,7 @@ def clip_metrics(
         "p50": np.median(ms),
         "p99": np.percentile(ms, 99),
         "max": ms.max(),
+        "cpu_p50": np.median(cpu_ms),
         "cpu_p99": np.percentile(cpu_ms, 99),
         "past_limit": int(np.any(past, axis=1).sum()),
         "step03": int((step > 0.3).sum()),
@@ -195,8 +196,9 @@ def run_clip_dex(dex: object, ik: SharpaIK, tips: np.ndarray) -> dict:
 
 
 CLIP_HEADER = (
-    f"{'set':<17}{'solver':<9}{'tip mean/p95 mm':>16}{'p50':>7}{'p99':>8}{'max':>8}{'cpu p99':>8}"
-    f"{'fails':>6}{'>limit':>7}{'>0.3':>6}{'>0.5':>6}{'>0.5 still':>11}{'beyond reach':>13}"
+    f"{'set':<17}{'solver':<9}{'tip mean/p95 mm':>16}{'p50':>7}{'p99':>8}{'max':>8}"
+    f"{'cpu p50/p99':>13}{'fails':>6}{'>limit':>7}{'>0.3':>6}{'>0.5':>6}{'>0.5 still':>11}"
+    f"{'beyond reach':>13}"
 )
 
 
@@ -206,7 +208,8 @@ def clip_line(name: str, solver: str, r: dict, beyond: float | None) -> str:
     return (
         f"{name:<17}{solver:<9}"
         + f"{r['tip_mean']:.2f}/{r['tip_p95']:.2f}".rjust(16)
-        + f"{r['p50']:7.3f}{r['p99']:8.3f}{r['max']:8.1f}{r['cpu_p99']:8.3f}"
+        + f"{r['p50']:7.3f}{r['p99']:8.3f}{r['max']:8.1f}"
+        + f"{r['cpu_p50']:.3f}/{r['cpu_p99']:.3f}".rjust(13)
         + (f"{r['failures']:6d}" if "failures" in r else f"{'':6}")
         + f"{r['past_limit']:7d}"
         f"{r['step03']:6d}{r['step05']:6d}{r['step05_still']:11d}{reach}"
