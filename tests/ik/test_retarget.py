@@ -228,3 +228,34 @@ def test_config_errors_name_file_and_key(tmp_path: Path) -> None:
     bad.write_text("[solver]\nqpsol = 'osqp'\n")
     with pytest.raises(RetargetConfigError, match="qpsol"):
         load_config(bad)
+    bad.write_text("[weights]\ntemporal = 0.3\n")  # the old per-radian weight
+    with pytest.raises(RetargetConfigError, match=r"unknown key 'temporal'.*joint_speed"):
+        load_config(bad)
+    bad.write_text("[weights]\njoint_speed = 0\n")
+    with pytest.raises(RetargetConfigError, match="joint_speed and frame_rate must be positive"):
+        load_config(bad)
+    bad.write_text("[solver]\nspeed_limit = -1\n")
+    with pytest.raises(RetargetConfigError, match="speed_limit"):
+        load_config(bad)
+
+
+def test_temporal_weight_follows_the_time_step() -> None:
+    w = load_config().weights
+    # A step of joint_speed * dt costs 1 mm: 12 rad/s over a 30 Hz frame is 0.4 rad.
+    assert w.temporal() * w.joint_speed / w.frame_rate == pytest.approx(1.0)
+    assert w.temporal(0.01) == pytest.approx(1.0 / (w.joint_speed * 0.01))
+
+
+def test_rate_limit_scales_with_dt(solver: SharpaIK) -> None:
+    solver.reset()
+    q0 = solver.solve(solver.model.tips(solver.neutral))
+    far = solver.model.tips(
+        np.clip(solver.model.upper * 0.9, solver.model.lower, solver.model.upper)
+    )
+    most = solver.config.solver.speed_limit * solver.model.velocity
+    for dt in (0.002, 0.01, 1 / 30):
+        q = solver.solve(far, q0, dt=dt)
+        assert np.all(np.abs(q - q0) <= most * dt + 1e-9)
+        assert np.abs(q - q0).max() > 0.5 * (most * dt).min()  # it does move, up to the limit
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        solver.solve(far, q0, dt=0.0)
