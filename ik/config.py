@@ -78,8 +78,8 @@ class SolverSettings:
     ftol_stall: float = 1e-4  # an accepted step gaining less than this fraction ends it
     min_step: float = 1e-9  # rad: a step below this ends the solve
     fallback: bool = True  # retry a failed solve with ipopt
-    # Rate limit: a warm-started step moves each joint by at most this fraction of its URDF
-    # velocity limit times dt (the hand could not follow faster); 0 turns it off.
+    # Rate limit: a step dt seconds after the previous one (dt given to the solve) moves each
+    # joint by at most this fraction of its URDF velocity limit times dt; 0 turns it off.
     speed_limit: float = 0.8
     qpsol: str = "daqp"  # QP of each step: "daqp" (compiled from CasADi's copy) or "qrqp"
 

@@ -153,10 +153,12 @@ class SharpaIK:
         """Joint angles (22,) for fingertip targets (5, 3) positions or (5, 4, 4) poses.
 
         `q_prev` is the warm start and the reference of the temporal term; by default the
-        previous solution of this solver. `dt` (s) is the time since that posture, which
-        scales the temporal term (default: one frame at the config's frame rate). After
-        `reset` the solve starts cold from the neutral posture, with the temporal term
-        of a posture one second old (it only picks among equally good answers).
+        previous solution of this solver. `dt` (s) is the time since that posture: it
+        scales the temporal term (default: one frame at the config's frame rate) and, only
+        when given, sets the rate limit (no joint faster than `speed_limit` times its
+        velocity limit). After `reset` the solve starts cold from the neutral posture, with
+        the temporal term of a posture one second old (it only picks among equally good
+        answers) and no rate limit.
         """
         t0 = time.perf_counter()
         pos, dirs = _targets(tips)
@@ -172,7 +174,7 @@ class SharpaIK:
         q0 = np.clip(ref, self.model.lower, self.model.upper)
         params = self._step.inputs[1]
         pack_params(pos, dirs, q0, self.config.weights.temporal(dt), out=params)
-        self._bounds(q0, dt, cold)
+        self._bounds(q0, None if cold else dt)
         if self.method == "gn":
             q = self._solve_gn(self._start(q0), t0)
         else:
@@ -182,25 +184,26 @@ class SharpaIK:
         self.counters.iterations += self.status.iterations
         return q.copy()
 
-    def solve_sequence(self, tips: np.ndarray, q_prev: np.ndarray | None = None) -> np.ndarray:
-        """Joint angles (N, 22) for a sequence of targets (N, 5, 3) or (N, 5, 4, 4)."""
+    def solve_sequence(
+        self, tips: np.ndarray, q_prev: np.ndarray | None = None, dt: float | None = None
+    ) -> np.ndarray:
+        """Joint angles (N, 22) for a sequence of targets (N, 5, 3) or (N, 5, 4, 4), `dt`
+        seconds apart (see `solve`)."""
         tips = np.asarray(tips, dtype=np.float64)
         if tips.ndim not in (3, 4):
             raise ValueError(f"tips must be (N, 5, 3) or (N, 5, 4, 4), got {tips.shape}")
         out = np.empty((len(tips), len(self.joint_names)))
         q = q_prev
         for k, frame in enumerate(tips):
-            q = out[k] = self.solve(frame, q)
+            q = out[k] = self.solve(frame, q, dt)
         return out
 
-    def _bounds(self, q0: np.ndarray, dt: float | None, cold: bool) -> None:
-        """This frame's box: the joint limits, within the rate limit of q0 when warm."""
+    def _bounds(self, q0: np.ndarray, dt: float | None) -> None:
+        """This frame's box: the joint limits, within the rate limit of q0 for a known dt."""
         lb, ub = self._step.inputs[2], self._step.inputs[3]
         frac = self.config.solver.speed_limit
-        if frac > 0.0 and not cold:
-            most = (
-                frac * (self.config.weights.frame_dt if dt is None else dt)
-            ) * self.model.velocity
+        if frac > 0.0 and dt is not None:
+            most = (frac * dt) * self.model.velocity
             np.maximum(self.model.lower, q0 - most, out=lb)
             np.minimum(self.model.upper, q0 + most, out=ub)
         else:

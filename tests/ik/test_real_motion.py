@@ -45,7 +45,7 @@ def solved(clip: dict[str, np.ndarray], solver: SharpaIK) -> dict[str, tuple]:
             np.empty((len(tips), 5)),
         )
         for k, frame in enumerate(tips):
-            q[k] = solver.solve(frame)
+            q[k] = solver.solve(frame, dt=1.0 / 30.0)  # the clip's frame rate
             beyond[k], err[k] = solver.status.out_of_reach, solver.status.tip_error
         out[name] = (q, beyond, err)
     return out
@@ -72,7 +72,7 @@ def test_rate_limit_holds_at_the_joint_velocity_limits(
 ) -> None:
     q = solved[name][0]
     most = (
-        solver.config.solver.speed_limit * solver.model.velocity / solver.config.weights.frame_rate
+        solver.config.solver.speed_limit * solver.model.velocity / 30.0  # the clip: dt = 1/30 s
     )
     assert np.all(np.abs(np.diff(q, axis=0)) <= most + 1e-9)
 

@@ -155,7 +155,7 @@ def run_clip_ours(ik: SharpaIK, tips: np.ndarray) -> tuple[dict, float]:
     failures = ik.counters.failures
     for k, frame in enumerate(tips):
         t0, c0 = time.perf_counter(), time.thread_time()
-        q[k] = ik.solve(frame)
+        q[k] = ik.solve(frame, dt=1.0 / 30.0)  # the clip's frame rate
         ms[k], cpu[k] = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         out[k] = ik.status.out_of_reach
     ik.background_fallback = False
