@@ -2,20 +2,22 @@
 
 CasADi holds the GIL through an ipopt solve (11-93 ms measured on bad frames, more than a
 30 Hz frame), so a thread would stall the caller just the same: the fallback runs in its own
-process instead. The caller hands over a failed frame with `submit` (when the worker is idle)
-and picks the answer up with `poll` on a later frame, which then starts from it if it is the
-better posture. The worker builds the same problem from the same URDF and config.
+process instead (`uvta.ik.fallback_worker`, started as a fresh interpreter, so the caller's
+main module is never imported again). The caller hands over a failed frame with `submit`
+(when the worker is idle) and picks the answer up with `poll` on a later frame, which then
+starts from it if it is the better posture. The worker builds the same problem from the
+same URDF and config.
 """
 
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
 import os
+import subprocess
+import sys
 import threading
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +43,10 @@ class BackgroundFallback:
     """
 
     def __init__(self, urdf: Path, config: RetargetConfig) -> None:
-        self._args = (str(urdf), config)
-        self._conn: Connection | None = None
-        self._proc: BaseProcess | None = None
+        self._setup = (str(urdf), config)
+        self._send: Connection | None = None
+        self._recv: Connection | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self._starter: threading.Thread | None = None
         self.busy = False
 
@@ -56,69 +59,62 @@ class BackgroundFallback:
             self._starter.join()
 
     def _spawn(self) -> None:
-        ctx = mp.get_context("spawn")  # no fork of a process that runs threads
-        conn, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker, args=(child, *self._args), daemon=True)
-        proc.start()
-        child.close()
-        self._proc = proc
-        self._conn = conn  # last: from here on `submit` uses it
+        jobs_r, jobs_w = os.pipe()
+        results_r, results_w = os.pipe()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "uvta.ik.fallback_worker", str(jobs_r), str(results_w)],
+            pass_fds=(jobs_r, results_w),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,  # solver chatter must not reach the caller's output
+        )
+        os.close(jobs_r)
+        os.close(results_w)
+        send = Connection(jobs_w, readable=False)
+        send.send(self._setup)
+        self._recv = Connection(results_r, writable=False)
+        self._send = send  # last: from here on `submit` uses it
 
     def submit(self, x0: np.ndarray, params: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
         """Hand a frame to the worker; False (nothing sent) while it starts or is busy."""
         self.start()
-        if self.busy or self._conn is None:
+        if self.busy or self._send is None:
             return False
-        self._conn.send((x0.copy(), params.copy(), lb.copy(), ub.copy()))
+        try:
+            self._send.send((x0.copy(), params.copy(), lb.copy(), ub.copy()))
+        except OSError:  # the worker died: no more fallbacks, the frames go on without
+            return False
         self.busy = True
         return True
 
     def poll(self) -> FallbackResult | None:
         """The finished answer, if there is one; never waits."""
-        if not self.busy or self._conn is None or not self._conn.poll():
+        if not self.busy or self._recv is None or not self._recv.poll():
             return None
         self.busy = False
-        q, f, success, reason = self._conn.recv()
+        try:
+            q, f, success, reason = self._recv.recv()
+        except (EOFError, OSError):
+            return None
         return FallbackResult(np.asarray(q), float(f), bool(success), str(reason))
 
     def wait(self, timeout: float) -> bool:
         """Whether an answer is ready within `timeout` seconds (it stays for `poll`)."""
-        return self.busy and self._conn is not None and self._conn.poll(timeout)
+        return self.busy and self._recv is not None and self._recv.poll(timeout)
 
     def close(self) -> None:
         """Stop the worker."""
         if self._starter is not None:
             self._starter.join()
-        if self._conn is None or self._proc is None:
-            return
-        with contextlib.suppress(OSError):  # the worker is gone already
-            self._conn.send(None)
-        self._proc.join(timeout=5)
-        if self._proc.is_alive():
-            self._proc.terminate()
-        self._conn.close()
-        self._conn = None
-
-
-def _worker(conn: Connection, urdf: str, config: RetargetConfig) -> None:
-    with contextlib.suppress(OSError):
-        os.nice(10)  # a rescue, not the main work: the capture threads come first
-    from uvta.ik.hand import load_hand
-    from uvta.ik.nlp import build_nlp
-    from uvta.ik.problem import build_problem
-
-    nlp = build_nlp(build_problem(load_hand(urdf), config), "ipopt", config.solver)
-    while True:
-        try:
-            job = conn.recv()
-        except EOFError:
-            return
-        if job is None:
-            return
-        x0, params, lb, ub = job
-        sol = nlp.solver(x0=x0, p=params, lbx=lb, ubx=ub)
-        stats = nlp.solver.stats()
-        q = np.clip(np.asarray(sol["x"]).ravel(), lb, ub)
-        conn.send(
-            (q, float(sol["f"]), bool(stats.get("success", False)), stats.get("return_status", ""))
-        )
+        if self._send is not None:
+            with contextlib.suppress(OSError):  # the worker is gone already
+                self._send.send(None)
+            self._send.close()
+        if self._proc is not None:
+            try:
+                self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        if self._recv is not None:
+            self._recv.close()
+        self._send = self._recv = self._proc = None
