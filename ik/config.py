@@ -75,7 +75,7 @@ class SolverSettings:
     tol: float = 1e-4  # projected gradient inf-norm (mm^2 per rad)
     ftol_abs: float = 1e-6  # mm^2: a full step promising less than this ends the solve...
     ftol_rel: float = 1e-3  # ...or less than this fraction of the objective
-    ftol_stall: float = 1e-4  # an accepted step gaining less than this fraction ends it
+    ftol_stall: float = 1e-3  # an accepted step gaining less than this fraction ends it
     min_step: float = 1e-9  # rad: a step below this ends the solve
     fallback: bool = True  # retry a failed solve with ipopt
     # Rate limit: a step dt seconds after the previous one (dt given to the solve) moves each
