@@ -40,7 +40,9 @@ def test_keeps_the_newest_sample_and_solves_at_a_viewing_rate(ik_and_exo) -> Non
         time.sleep(0.002)
     time.sleep(0.1)
     out = r.drain()
+    assert ik.background_fallback  # a failed frame would not wait for ipopt
     r.close()
+    assert not ik.background_fallback  # and its worker is gone with the stream
     assert 60 * 1.5 <= len(out) <= 100 * 1.5 + 5
     assert r.solved + r.skipped == n or r.solved + r.skipped == n - 1  # last may be pending
     assert worst_submit < 0.01  # submit never waits for a solve

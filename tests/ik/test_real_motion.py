@@ -108,3 +108,33 @@ def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
     assert 0.05 < (beyond > 0).mean() < 0.5  # the human's fingers are longer, at times
     # No posture gets a fingertip closer than its reach ball allows.
     assert np.all(err >= beyond - 1e-6)
+
+
+def test_a_target_leaving_reach_keeps_the_posture_continuous(solver: SharpaIK) -> None:
+    # The middle fingertip moves out along its finger, from well inside its reach to 40 mm
+    # beyond, 1 mm a frame, the other fingers still: no rate limit (no dt), so any
+    # smoothness is the problem's own.
+    q_open = np.clip(0.15 * solver.model.upper, solver.model.lower, solver.model.upper)
+    tips = solver.model.tips(q_open)
+    base = solver.model.chains[2][0].origin[:3, 3]
+    direction = (tips[2] - base) / np.linalg.norm(tips[2] - base)
+    solver.reset()
+    q_prev, steps, beyond = None, [], []
+    for d in np.arange(-0.02, 0.04, 0.001):
+        frame = tips.copy()
+        frame[2] = tips[2] + d * direction
+        q = solver.solve(frame)
+        if q_prev is not None:
+            steps.append(np.abs(q - q_prev).max())
+        beyond.append(solver.status.out_of_reach[2])
+        q_prev = q
+    # No flip between bent solutions (those are 0.6 rad and more). Straightening the last
+    # millimetres takes the largest steps, as the reach of a nearly straight finger grows
+    # only with the square of its flexion; beyond reach the posture stays put.
+    assert max(steps) < 0.3
+    assert max(steps[-30:]) < 0.03
+    assert beyond[0] == 0.0 and beyond[-1] > 0.02
+    assert np.all(np.diff(beyond) >= -1e-9)
+    # Far out of reach the finger is straight, pointing at the target.
+    straight = solver.model.tips(q_prev)[2]
+    assert np.linalg.norm(np.cross(straight - base, direction)) < 2e-3
