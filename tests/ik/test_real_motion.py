@@ -77,13 +77,10 @@ def test_rate_limit_holds_at_the_joint_velocity_limits(
     assert np.all(np.abs(np.diff(q, axis=0)) <= most + 1e-9)
 
 
-@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
-def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
-    name: str, clip: dict, solved: dict, solver: SharpaIK
-) -> None:
-    tips, (_, beyond, err) = clip[name], solved[name]
-    # Recomputed here from the URDF chains: the distance of each target from its finger's
-    # first joint, against the longest reach scipy finds from straight and random postures.
+@pytest.fixture(scope="module")
+def reach(solver: SharpaIK) -> tuple[np.ndarray, np.ndarray]:
+    """(base (5, 3), radius (5,)) recomputed from the URDF chains: each finger's first joint
+    and the longest reach scipy finds from the straight finger and random postures."""
     base = np.array([chain[0].origin[:3, 3] for chain in solver.model.chains])
     lo, hi = solver.model.lower, solver.model.upper
     rng = np.random.default_rng(1)
@@ -103,6 +100,15 @@ def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
         ]:
             res = minimize(minus_reach, x0, bounds=bounds, method="L-BFGS-B")
             radius[f] = max(radius[f], -res.fun)
+    return base, radius
+
+
+@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
+def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
+    name: str, clip: dict, solved: dict, reach: tuple[np.ndarray, np.ndarray]
+) -> None:
+    tips, (_, beyond, err) = clip[name], solved[name]
+    base, radius = reach
     expected = np.maximum(np.linalg.norm(tips - base, axis=-1) - radius, 0.0)
     assert np.allclose(beyond, expected, atol=0.1e-3)
     assert 0.05 < (beyond > 0).mean() < 0.5  # the human's fingers are longer, at times
