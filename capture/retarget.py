@@ -115,11 +115,15 @@ class OnlineRetargeter:
             self.cpu_s = time.thread_time() - t_cpu
 
 
+MIN_DT_S = 1e-3  # two samples stamped (nearly) alike still count as a millisecond apart
+
+
 def frame_dt(last_ns: int | None, now_ns: int) -> float | None:
-    """Seconds between two solved samples for the IK (None: the IK's default frame time)."""
-    if last_ns is None or now_ns <= last_ns:
+    """Seconds between two solved samples for the IK; None for the first of a stream."""
+    if last_ns is None:
         return None
-    return min((now_ns - last_ns) * 1e-9, 1.0)  # after a long gap the old posture counts little
+    # Clamped: after a long gap the old posture counts little and the rate limit is loose.
+    return min(max((now_ns - last_ns) * 1e-9, MIN_DT_S), 1.0)
 
 
 def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any]]:

@@ -102,6 +102,6 @@ def test_fingertip_directions_reach_the_ik_and_the_message(ik_and_exo) -> None:
 
 def test_frame_dt_between_solved_samples() -> None:
     assert frame_dt(None, 5) is None
-    assert frame_dt(10, 10) is None  # no time passed: the IK's own frame time
+    assert frame_dt(10, 10) == 1e-3  # stamped alike (or backwards): the smallest step
     assert frame_dt(0, 10_000_000) == pytest.approx(0.01)
     assert frame_dt(0, 5_000_000_000) == 1.0  # a long gap counts as one second
