@@ -1,9 +1,14 @@
 """Online retargeting during capture: exo angles -> fingertips -> 22 Sharpa joints.
 
 The recorder's writer thread hands each exoskeleton sample to `OnlineRetargeter.submit`,
-which only keeps the newest one; a worker thread runs the exo FK and the IK on it and queues
-the results, which the writer thread collects with `drain()` and writes as derived channels.
-So the IK never holds up recording: when it cannot keep up with the encoder rate it skips
+which only keeps the newest one; a worker thread runs the exo FK and the IK on it (fingertip
+poses: positions and directions, the time since the last solved sample scaling the IK's
+temporal term and rate limit) and queues the results, which the writer thread collects with
+`drain()` and writes as derived channels.
+
+A frame whose solve fails keeps the best posture found and hands ipopt the rest in a worker
+process (`SharpaIK.background_fallback`), so no frame waits longer than its own solve. So
+the IK never holds up recording: when it cannot keep up with the encoder rate it skips
 samples (counted), and the raw encoders are in the file anyway for offline retargeting.
 """
 
@@ -85,6 +90,10 @@ class OnlineRetargeter:
     def _run(self) -> None:
         t_cpu = time.thread_time()
         next_t = time.monotonic()
+        last_ns: int | None = None
+        self._ik.reset()  # a new stream: the first sample starts cold, not from a stale posture
+        # A failed frame never waits for ipopt: it runs in a worker process meanwhile.
+        self._ik.background_fallback = True
         while True:
             wait = next_t - time.monotonic()
             if wait > 0:
@@ -94,14 +103,27 @@ class OnlineRetargeter:
                 while self._latest is None and not self._stop:
                     self._cond.wait()
                 if self._stop:
+                    self._ik.background_fallback = False
                     return
                 sample, capture_ns = self._latest  # type: ignore[misc]
                 self._latest = None
             poses = self._exo.fingertip_poses(sample.payload.angles)
-            q = self._ik.solve(poses[:, :3, 3])
+            q = self._ik.solve(poses, dt=frame_dt(last_ns, capture_ns))
+            last_ns = capture_ns
             self._out.append(Retargeted(capture_ns, sample.seq, poses, q, self._ik.status))
             self.solved += 1
             self.cpu_s = time.thread_time() - t_cpu
+
+
+MIN_DT_S = 1e-3  # two samples stamped (nearly) alike still count as a millisecond apart
+
+
+def frame_dt(last_ns: int | None, now_ns: int) -> float | None:
+    """Seconds between two solved samples for the IK; None for the first of a stream."""
+    if last_ns is None:
+        return None
+    # Clamped: after a long gap the old posture counts little and the rate limit is loose.
+    return min(max((now_ns - last_ns) * 1e-9, MIN_DT_S), 1.0)
 
 
 def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any]]:
@@ -125,6 +147,8 @@ def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any
         iterations=int(st.iterations),
         tip_error_m=[float(v) for v in st.tip_error],
         solve_time_s=float(st.time_s),
+        out_of_reach_m=[float(v) for v in st.out_of_reach],
+        direction_error_rad=[float(v) for v in st.direction_error],
     )
     set_time(joints.timestamp, r.capture_ns)
     return [(FINGERTIPS, tips), (SHARPA_JOINTS, joints)]

@@ -21,6 +21,12 @@ def tip_errors(ik: SharpaIK, q: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return np.linalg.norm(ik.model.tips(q) - targets, axis=-1)
 
 
+def cold(ik: SharpaIK, target: np.ndarray) -> np.ndarray:
+    """A solve from the neutral posture with no history (what a first frame gets)."""
+    ik.reset()
+    return ik.solve(target)
+
+
 def within_limits(ik: SharpaIK, q: np.ndarray) -> bool:
     return bool(np.all(q >= ik.model.lower) and np.all(q <= ik.model.upper))
 
@@ -29,7 +35,7 @@ def test_random_reachable_targets_cold_start(solver: SharpaIK) -> None:
     rng = np.random.default_rng(11)
     q_true = rng.uniform(solver.model.lower, solver.model.upper, (150, 22))
     targets = solver.model.tips(q_true)
-    q = np.array([solver.solve(t, solver.neutral) for t in targets])
+    q = np.array([cold(solver, t) for t in targets])
     err = tip_errors(solver, q, targets)
     assert err.mean() <= 0.3e-3 and np.percentile(err, 95) <= 0.5e-3
     assert within_limits(solver, q)
@@ -55,7 +61,7 @@ def test_target_poses_also_match_fingertip_directions(solver: SharpaIK) -> None:
     rng = np.random.default_rng(12)
     q_true = rng.uniform(solver.model.lower, solver.model.upper, (40, 22))
     poses = solver.model.fk(q_true)
-    q = np.array([solver.solve(p, solver.neutral) for p in poses])
+    q = np.array([cold(solver, p) for p in poses])
     err = tip_errors(solver, q, poses[:, :, :3, 3])
     assert err.mean() <= 0.3e-3 and np.percentile(err, 95) <= 0.5e-3
     dirs = solver.model.fk(q)[:, :, :3, 2]
@@ -108,7 +114,7 @@ def test_a_failed_solve_falls_back_to_ipopt_and_says_so(ik_cache: Path) -> None:
     cfg = load_config()
     ik = SharpaIK(config=replace(cfg, solver=replace(cfg.solver, max_iter=1)), cache_dir=ik_cache)
     target = ik.model.tips(np.clip(ik.model.upper * 0.8, ik.model.lower, ik.model.upper))
-    q = ik.solve(target, ik.neutral)
+    q = cold(ik, target)
     s = ik.status
     assert s.fallback and s.method == "ipopt" and s.success
     assert ik.counters.failures == 1 and ik.counters.fallbacks_failed == 0
@@ -117,9 +123,52 @@ def test_a_failed_solve_falls_back_to_ipopt_and_says_so(ik_cache: Path) -> None:
         config=replace(cfg, solver=replace(cfg.solver, max_iter=1, fallback=False)),
         cache_dir=ik_cache,
     )
-    no_fallback.solve(target, ik.neutral)
+    cold(no_fallback, target)
     assert not no_fallback.status.success and no_fallback.status.reason == "max_iter"
     assert not no_fallback.status.fallback and no_fallback.counters.failures == 1
+
+
+def test_background_fallback_never_holds_a_frame(ik_cache: Path) -> None:
+    cfg = load_config()
+    one_step = replace(cfg, solver=replace(cfg.solver, max_iter=1))  # every solve fails
+    ik = SharpaIK(config=one_step, cache_dir=ik_cache)
+    no_fallback = replace(one_step, solver=replace(one_step.solver, fallback=False))
+    twin = SharpaIK(config=no_fallback, cache_dir=ik_cache)
+    ik.background_fallback = True
+    assert ik.background is not None
+    ik.background.start(wait=True)  # as after the first failure of a stream
+    try:
+        target = ik.model.tips(np.clip(ik.model.upper * 0.8, ik.model.lower, ik.model.upper))
+        ik.reset()
+        twin.reset()
+        t0 = time.perf_counter()
+        q1 = ik.solve(target)
+        took = time.perf_counter() - t0
+        assert np.array_equal(q1, twin.solve(target))  # the frame keeps Gauss-Newton's posture
+        assert ik.status.fallback and ik.status.method == "gn" and not ik.status.success
+        assert "background" in ik.status.reason
+        # ipopt alone takes longer than that frame did (11-93 ms on bad frames).
+        ipopt = SharpaIK(config=one_step, method="ipopt", compile=False)
+        t0 = time.perf_counter()
+        ipopt.solve(target)
+        assert took < time.perf_counter() - t0
+        assert ik.background.wait(60.0)
+        # The next frame (a second later: no rate limit in the way) starts from ipopt's
+        # answer, and its one Gauss-Newton step lands on target.
+        q2, q2_twin = ik.solve(target, dt=1.0), twin.solve(target, dt=1.0)
+        assert ik.counters.fallbacks_used == 1 and ik.counters.fallbacks_failed == 0
+        assert tip_errors(ik, q2, target).max() < 0.5e-3
+        assert tip_errors(ik, q2_twin, target).max() > 2e-3  # without it, still far
+        # After reset an answer for the old stream is not used.
+        ik.reset()
+        ik.solve(target)
+        assert ik.background.wait(60.0)
+        ik.reset()
+        ik.solve(target)
+        assert ik.counters.fallbacks_used == 1
+    finally:
+        ik.close()
+    assert ik.background is None
 
 
 def test_interpreted_and_compiled_steps_agree(solver: SharpaIK) -> None:
@@ -179,3 +228,34 @@ def test_config_errors_name_file_and_key(tmp_path: Path) -> None:
     bad.write_text("[solver]\nqpsol = 'osqp'\n")
     with pytest.raises(RetargetConfigError, match="qpsol"):
         load_config(bad)
+    bad.write_text("[weights]\ntemporal = 0.3\n")  # the old per-radian weight
+    with pytest.raises(RetargetConfigError, match=r"unknown key 'temporal'.*joint_speed"):
+        load_config(bad)
+    bad.write_text("[weights]\njoint_speed = 0\n")
+    with pytest.raises(RetargetConfigError, match="joint_speed and frame_rate must be positive"):
+        load_config(bad)
+    bad.write_text("[solver]\nspeed_limit = -1\n")
+    with pytest.raises(RetargetConfigError, match="speed_limit"):
+        load_config(bad)
+
+
+def test_temporal_weight_follows_the_time_step() -> None:
+    w = load_config().weights
+    # A step of joint_speed * dt costs 1 mm: 12 rad/s over a 30 Hz frame is 0.4 rad.
+    assert w.temporal() * w.joint_speed / w.frame_rate == pytest.approx(1.0)
+    assert w.temporal(0.01) == pytest.approx(1.0 / (w.joint_speed * 0.01))
+
+
+def test_rate_limit_scales_with_dt(solver: SharpaIK) -> None:
+    solver.reset()
+    q0 = solver.solve(solver.model.tips(solver.neutral))
+    far = solver.model.tips(
+        np.clip(solver.model.upper * 0.9, solver.model.lower, solver.model.upper)
+    )
+    most = solver.config.solver.speed_limit * solver.model.velocity
+    for dt in (0.002, 0.01, 1 / 30):
+        q = solver.solve(far, q0, dt=dt)
+        assert np.all(np.abs(q - q0) <= most * dt + 1e-9)
+        assert np.abs(q - q0).max() > 0.5 * (most * dt).min()  # it does move, up to the limit
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        solver.solve(far, q0, dt=0.0)
