@@ -1,6 +1,6 @@
 """Table 1's ablations on simulated archives: held-out robot action error per variant.
 
-    python -m tools.bench.ablations --archives DIR... [--seeds 3] [--epochs 6] [--config tiny]
+    python tools/bench/ablations.py --archives DIR... [--seeds 3] [--epochs 6] [--config tiny]
 
 Every variant is trained with `uvta-train`'s own loop (uvta.training.train) on the same archives
 and the same held-out robot episodes, once per seed, and scored on those episodes by sampling

@@ -1,6 +1,6 @@
 """Retargeting benchmark: our Gauss-Newton IK against ipopt on the same problem.
 
-    python -m tools.bench.ik [--seconds 60] [--random 300] [--sqpmethod] [--vendor-urdf PATH]
+    python tools/bench/ik.py [--seconds 60] [--random 300] [--sqpmethod] [--vendor-urdf PATH]
                              [--clip PATH] [--no-dex] [--clip-only]
 
 Three target sets: `trajectory`, the robot's own fingertips along the scripted 30 Hz

@@ -1,6 +1,6 @@
 """Training-data throughput: samples/s through a PyTorch DataLoader, cache vs raw MCAP.
 
-    python -m tools.bench.loader [--archives DIR...] [--seconds 10] [--batch 250] [--workers 2]
+    python tools/bench/loader.py [--archives DIR...] [--seconds 10] [--batch 250] [--workers 2]
 
 Both paths serve the same samples (normalised image, touch, action chunk, masks) with the
 co-training sampler. "raw MCAP" is what a loader without a cache does: it opens the archives,

@@ -1,6 +1,6 @@
 """Training and inference benchmark of the UVTA policy on this machine.
 
-    python -m tools.bench.train [--configs tiny,full] [--steps 10] [--batch N] [--workers N]
+    python tools/bench/train.py [--configs tiny,full] [--steps 10] [--batch N] [--workers N]
 
 For each config: training samples/s over `--steps` optimisation steps after `--warmup` ones
 (AdamW + EMA update, bf16 autocast on CUDA as training does), inference ms per action chunk
