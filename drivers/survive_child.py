@@ -101,6 +101,7 @@ def resolve_target(target: str) -> Any:
 
 def child_main(conn: Connection, target: str, options: dict[str, Any]) -> None:
     """Entry point of the child process: run `target(link, options)` until told to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C hits the group: the parent stops us
     sys.path[:0] = list(options.get("sys_path", []))
     link = ChildLink(conn)
     try:

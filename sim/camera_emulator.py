@@ -1,12 +1,29 @@
 """The simulated wrist camera: the scripted scene through a synthetic fisheye, as JPEGs on the
 schedule of `uvta.drivers.video_file.PacedSource` (a free-running sensor with a V4L2 queue and
 injectable faults), and a writer of MJPG videos whose stored bytes a test knows.
+
+`RenderedSource` renders in the calling interpreter (tests, offline tools). The simulated rig
+uses `RenderProcessSource`: a real camera encodes on its own silicon, so the emulated one
+renders in its own process (`python -m uvta.sim.camera_emulator`, like the slcan adapter)
+and the recorder's interpreter only receives the JPEG bytes, on the same schedule and with
+the same buffer timestamps the driver sees from `RenderedSource`.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -61,6 +78,167 @@ class RenderedSource(PacedSource):
         return self.render_jpeg(self.start_t + counter / self.fps)
 
 
+_REQUEST = struct.Struct("<d")  # scene time, s
+_REPLY = struct.Struct("<I")  # JPEG length, then the bytes
+_READY = b"ready\n"
+
+
+class RenderProcessSource(PacedSource):
+    """`RenderedSource`'s frames, rendered and encoded in a child process.
+
+    The schedule (and its faults and log) stays here; the child gets one request per frame
+    (the scene time) and answers with the JPEG. The next frames' scene times are known as soon
+    as a frame is taken, so they are asked for at once: the child renders while the grab
+    thread waits for the capture time, and a frame is ready when it is due. Ctrl-C reaches
+    the child with the terminal's process group: it ignores SIGINT and ends when this side
+    closes its stdin.
+    """
+
+    AHEAD = 3  # frames asked for ahead: 100 ms of renderer starvation at 30 fps goes unseen
+
+    def __init__(
+        self,
+        scene: SceneConfig,
+        width: int = 640,
+        height: int = 480,
+        fps: float = 30.0,
+        start_t: float = 0.0,
+        quality: int = 90,
+        scene_t0_ns: int | None = None,
+        **paced: object,
+    ) -> None:
+        super().__init__(fps, **paced)  # type: ignore[arg-type]
+        self.scene_config = scene
+        self.width, self.height = width, height
+        self.start_t = start_t
+        self.quality = quality
+        self.scene_t0_ns = scene_t0_ns
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._asked: deque[float] = deque()  # scene times requested, in order
+
+    def describe(self) -> str:
+        return f"rendered fisheye {self.width}x{self.height} at {self.fps:g} fps (own process)"
+
+    @property
+    def pid(self) -> int | None:
+        """The renderer's process id while it runs."""
+        return self._proc.pid if self._proc is not None else None
+
+    def _open_media(self) -> None:
+        if self._proc is not None:
+            return
+        root = str(Path(__file__).resolve().parents[1])
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]),
+        }
+        config = json.dumps(dataclasses.asdict(self.scene_config))
+        cmd = [sys.executable, "-m", "uvta.sim.camera_emulator", "--scene", config,
+               "--size", f"{self.width}x{self.height}", "--quality", str(self.quality)]  # fmt: skip
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._asked.clear()
+        # The schedule starts when this returns: wait until the child can render at once.
+        if self._proc.stdout.read(len(_READY)) != _READY:  # type: ignore[union-attr]
+            self.stop()
+            raise RuntimeError("the camera renderer process did not start")
+
+    def _close_media(self) -> None:
+        """Kept running across close/open (a reopen after a stall); `stop()` ends it."""
+
+    def stop(self) -> None:
+        """End the renderer process; safe twice."""
+        self.close()
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        with contextlib.suppress(OSError):
+            proc.stdin.close()  # type: ignore[union-attr]
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()  # type: ignore[union-attr]
+
+    def _scene_t(self, counter: int, capture_ns: int) -> float:
+        if self.scene_t0_ns is not None:  # one scene clock shared with the other emulators
+            return (capture_ns - self.scene_t0_ns) / _NS
+        return self.start_t + counter / self.fps
+
+    def _ask(self, t: float) -> None:
+        assert self._proc is not None and self._proc.stdin is not None
+        self._proc.stdin.write(_REQUEST.pack(t))
+        self._proc.stdin.flush()
+        self._asked.append(t)
+
+    def _answer(self) -> bytes:
+        assert self._proc is not None and self._proc.stdout is not None
+        self._asked.popleft()
+        head = _read_exactly(self._proc.stdout, _REPLY.size)
+        return _read_exactly(self._proc.stdout, _REPLY.unpack(head)[0])
+
+    def _ask_ahead(self, counter: int) -> None:
+        """Ask for the frames due after `counter` (`_emit` has advanced the schedule to the
+        next one), so that a child that was briefly starved of CPU has frames in hand."""
+        for i in range(self.AHEAD):
+            due = self._anchor_ns + round((self._k + i) * _NS / self.fps)
+            t = self._scene_t(counter + 1 + i, due)
+            if t not in self._asked:
+                self._ask(t)
+
+    def _produce(self, counter: int, capture_ns: int, deliver: bool) -> bytes | None:
+        if self._proc is None:
+            return None
+        if not deliver:  # a lost frame is never rendered; one asked for ahead is skipped
+            return b""
+        t = self._scene_t(counter, capture_ns)
+        try:
+            if t not in self._asked:
+                self._ask(t)
+            while True:
+                asked, jpeg = self._asked[0], self._answer()
+                if asked == t:
+                    break
+            self._ask_ahead(counter)
+        except (OSError, EOFError) as e:
+            raise RuntimeError(f"the camera renderer process failed: {e}") from e
+        return jpeg
+
+
+def _read_exactly(f: BinaryIO, n: int) -> bytes:
+    data = f.read(n)
+    if data is None or len(data) != n:
+        raise EOFError("the camera renderer process ended")
+    return data
+
+
+def _serve(source: RenderedSource, requests: BinaryIO, replies: BinaryIO) -> None:
+    """The child's loop: a scene time in, its JPEG out, until stdin closes."""
+    source.render_jpeg(0.0)  # first-call costs (allocation, tables) before the schedule starts
+    replies.write(_READY)
+    replies.flush()
+    while len(head := requests.read(_REQUEST.size)) == _REQUEST.size:
+        jpeg = source.render_jpeg(_REQUEST.unpack(head)[0])
+        replies.write(_REPLY.pack(len(jpeg)) + jpeg)
+        replies.flush()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry of the renderer process: scene times on stdin, length-prefixed JPEGs on stdout."""
+    # Ctrl-C goes to the terminal's whole process group: the parent stops us, not the key.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    p = argparse.ArgumentParser(description="Render the simulated wrist camera's JPEGs.")
+    p.add_argument("--scene", required=True, help="SceneConfig as JSON")
+    p.add_argument("--size", default="640x480", help="WIDTHxHEIGHT")
+    p.add_argument("--quality", type=int, default=90, help="JPEG quality")
+    a = p.parse_args(argv)
+    width, height = (int(v) for v in a.size.split("x"))
+    source = RenderedSource(Scene(SceneConfig(**json.loads(a.scene))), width, height,
+                            quality=a.quality)  # fmt: skip
+    with contextlib.suppress(BrokenPipeError):  # the recorder went away
+        _serve(source, sys.stdin.buffer, sys.stdout.buffer)
+
+
 def write_mjpg_video(
     path: str | Path, frames: Iterable[np.ndarray | bytes], fps: float, quality: int = 90
 ) -> list[bytes]:
@@ -100,3 +278,7 @@ def prerender_loop(path: Path, seconds: float, width: int, height: int, fps: int
     n = max(1, round(seconds * fps))
     write_mjpg_video(path, (source.render_jpeg(k / fps) for k in range(n)), fps)
     return n
+
+
+if __name__ == "__main__":
+    main()

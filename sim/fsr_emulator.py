@@ -405,8 +405,11 @@ def main(argv: list[str] | None = None) -> None:
     link, log, no_control = ns.pop("link"), ns.pop("log"), ns.pop("no_control")
     board = _Board(FsrEmulatorConfig(**ns), link, log)
     signal.signal(signal.SIGTERM, lambda *_: setattr(board, "done", True))
-    with contextlib.suppress(KeyboardInterrupt):
-        board.run(use_stdin=not no_control)
+    if no_control:  # run from a shell: Ctrl-C ends it
+        signal.signal(signal.SIGINT, lambda *_: setattr(board, "done", True))
+    else:  # Ctrl-C reaches the recorder's whole process group: the recorder stops us
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    board.run(use_stdin=not no_control)
 
 
 class FsrEmulator:

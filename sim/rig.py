@@ -1,9 +1,10 @@
 """The simulated rig: every emulator on one scene clock, the real drivers against them.
 
 Each emulator sits behind its real OS channel: the FSR board on a pty in its own process, the
-exoskeleton behind an slcan adapter on a pty in its own process, the fisheye renderer behind
-the camera's frame source, and the trackers in a child process like libsurvive. The session it
-returns is capture's own `RigSession`, so the recorder cannot tell it from hardware.
+exoskeleton behind an slcan adapter on a pty in its own process, the fisheye renderer in its
+own process behind the camera's frame source, and the trackers in a child process like
+libsurvive. The session it returns is capture's own `RigSession`, so the recorder cannot tell
+it from hardware.
 """
 
 from __future__ import annotations
@@ -79,10 +80,10 @@ def open_sim(options: SimOptions) -> RigSession:
     from uvta.drivers.exo import ExoConfig, ExoDriver
     from uvta.drivers.fsr import FsrConfig, FsrDriver
     from uvta.drivers.video_file import VideoFileSource
-    from uvta.sim.camera_emulator import RenderedSource
+    from uvta.sim.camera_emulator import RenderProcessSource
     from uvta.sim.exo_emulator import EmulatorConfig, EncoderNodes
     from uvta.sim.fsr_emulator import FsrEmulator, FsrEmulatorConfig
-    from uvta.sim.scene import Scene, SceneConfig
+    from uvta.sim.scene import SceneConfig
     from uvta.sim.slcan_emulator import SlcanEmulator
     from uvta.sim.tracker_emulator import SyntheticChildTrackerSource
 
@@ -123,16 +124,16 @@ def open_sim(options: SimOptions) -> RigSession:
                 ExoConfig(interface="virtual", channel=channel, rate_hz=options.exo_rate_hz)
             )
 
-        scene = Scene(SceneConfig(seed=options.seed))
-        if options.camera == "render":
-            source = RenderedSource(
-                scene,
+        if options.camera == "render":  # rendered in its own process, as a camera's own chip
+            source = RenderProcessSource(
+                SceneConfig(seed=options.seed),
                 options.camera_width,
                 options.camera_height,
                 options.camera_fps,
                 scene_t0_ns=scene_t0_ns,
                 buffers=options.camera_buffers,
             )
+            closers.append(source.stop)
         else:
             source = VideoFileSource(options.camera, buffers=options.camera_buffers)
         camera = FisheyeCamera(source, nominal_fps=source.fps)

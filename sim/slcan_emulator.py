@@ -23,6 +23,7 @@ import json
 import os
 import pty
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -310,6 +311,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--calibration", help="TOML file with the emulated mounting zero/direction")
     p.add_argument("--scene-t0", type=float, help="time.monotonic() of scene time 0")
     a = p.parse_args(argv)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C hits the group: closing stdin stops us
     cal = ExoCalibration.load(a.calibration) if a.calibration else ExoCalibration()
     nodes = tuple(int(n) for n in a.nodes.split(","))
     cfg = EmulatorConfig(

@@ -1,10 +1,14 @@
 """Recorder benchmark: the whole simulated rig at full rates into one episode.
 
-    python tools/bench/capture.py [--seconds 60] [--warmup 120] [--out DIR]
+    python tools/bench/capture.py [--seconds 60] [--warmup 120] [--camera loop|live|both]
+                                  [--out DIR]
 
-FSR 1 kHz, exo 500 Hz, wrist camera 1280x800 @ 60 fps (a pre-rendered MJPG loop played
-through the video-file source: the renderer is too slow for 60 fps), trackers 250 Hz, each
-device behind its real channel. After `--warmup` seconds of clock learning (by default the
+FSR 1 kHz, exo 500 Hz, trackers 250 Hz, each device behind its real channel, and the wrist
+camera in one of two modes: `loop`, 1280x800 @ 60 fps from a pre-rendered MJPG loop played
+through the video-file source (the renderer is too slow for 60 fps), or `live`, the simulated
+rig's defaults (`uvta-capture --sim`: the fisheye renderer at 640x480 @ 30 fps in its own
+process). `both` (the default) runs one after the other and ends with their losses side by
+side. After `--warmup` seconds of clock learning (by default the
 estimator's fit window; `--warmup 15` shows a first episode right after a cold start) one
 episode is recorded for `--seconds`, then per stream it prints expected / recorded / lost
 (against the emulators' own logs), the capture-time error p50/p99 of the estimator next to
@@ -212,15 +216,33 @@ def print_targets(rows: list[Row], writer_share: float, out=sys.stdout) -> None:
         print(f"  [{'ok' if ok else 'MISSED'}] {text}", file=out)
 
 
-def run(seconds: float, warmup: float, out_dir: Path) -> None:
-    """Record one episode from the full-rate simulated rig and print the table."""
+@dataclass
+class Result:
+    """One mode's outcome, for the side-by-side lines."""
+
+    mode: str
+    lost: dict[str, int]
+    degraded: bool
+    recorder_cpu: float  # whole recorder process, % of one core
+
+
+def sim_options(mode: str, out_dir: Path) -> SimOptions:
+    """The simulated rig of one camera mode (`loop` pre-renders its video into out_dir)."""
+    if mode == "live":
+        return SimOptions()  # what `uvta-capture --sim` records
     avi = out_dir / "camera-loop.avi"
     t = time.monotonic()
     n = prerender_loop(avi, 2.0, 1280, 800, 60)
     print(f"pre-rendered {n} frames 1280x800 in {time.monotonic() - t:.1f} s", flush=True)
-    options = SimOptions(
+    return SimOptions(
         fsr_rate_hz=1000, exo_rate_hz=500, tracker_rate_hz=250, camera=str(avi), camera_fps=60
     )
+
+
+def run(seconds: float, warmup: float, out_dir: Path, mode: str = "loop") -> Result:
+    """Record one episode from the full-rate simulated rig and print the table."""
+    print(f"\n== camera {mode} ==", flush=True)
+    options = sim_options(mode, out_dir)
     session = open_sim(options)
     sim = session.sim
     assert sim is not None
@@ -274,6 +296,19 @@ def run(seconds: float, warmup: float, out_dir: Path) -> None:
         print(f"  driver {name:<16}{100 * c / wall:6.1f}")
     print(f"  whole recorder process {100 * proc / wall:6.1f}   (emulators run elsewhere)")
     print(f"  writer backlog peak {rec.backlog_peak} samples")
+    lost = {r.name.split()[0]: r.lost for r in rows}
+    return Result(mode, lost, summary.degraded, 100 * proc / wall)
+
+
+def print_modes(results: list[Result], out=sys.stdout) -> None:
+    """Each camera mode's losses per stream, side by side."""
+    names = list(dict.fromkeys(n for r in results for n in r.lost))
+    print("\nlost per stream by camera mode:", file=out)
+    print(f"  {'mode':<6}" + "".join(f"{n:>20}" for n in names)
+          + f"{'degraded':>10}{'recorder CPU %':>16}", file=out)  # fmt: skip
+    for r in results:
+        cells = "".join(f"{r.lost.get(n, 0):>20}" for n in names)
+        print(f"  {r.mode:<6}{cells}{r.degraded!s:>10}{r.recorder_cpu:>16.0f}", file=out)
 
 
 def _process_cpu() -> float:
@@ -291,14 +326,24 @@ def main(argv: list[str] | None = None) -> int:
         "the FSR board's 100 ppm skew against 1 ms USB polls shows as one slip per 10 s and "
         "the fit is best once the window holds several)",
     )  # fmt: skip
+    p.add_argument(
+        "--camera", choices=("loop", "live", "both"), default="both",
+        help="loop: 1280x800 @ 60 fps pre-rendered; live: the renderer at the simulated "
+        "rig's defaults (640x480 @ 30 fps, own process); both (default)",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, help="keep the episode and logs here (default: temp)")
     args = p.parse_args(argv)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        run(args.seconds, args.warmup, args.out)
-    else:
-        with tempfile.TemporaryDirectory(prefix="uvta-bench-") as d:
-            run(args.seconds, args.warmup, Path(d))
+    modes = ("loop", "live") if args.camera == "both" else (args.camera,)
+    results = []
+    for mode in modes:
+        if args.out is not None:
+            out = args.out / mode
+            out.mkdir(parents=True, exist_ok=True)
+            results.append(run(args.seconds, args.warmup, out, mode))
+        else:
+            with tempfile.TemporaryDirectory(prefix="uvta-bench-") as d:
+                results.append(run(args.seconds, args.warmup, Path(d), mode))
+    print_modes(results)
     return 0
 
 
