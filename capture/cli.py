@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import logging
 import os
@@ -10,6 +11,7 @@ import queue
 import re
 import signal
 import sys
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -18,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
-from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.recorder import Recorder
 from uvta.capture.rig import RigFileError, load_rig
 from uvta.capture.setup import RigSession, named, open_named_rig, open_rig
 from uvta.capture.status import StatusLine, print_summary
+from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import DeviceError
 
 from uvta.archive.layout import episode_path, find_unfinished
@@ -29,6 +32,8 @@ from uvta.archive.writer import repair_episode
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+_MIN_EPISODE_S = 0.5  # an episode stopped sooner holds nothing anyone meant to record
+_ANSWER_S = 3.0  # a device that has sent nothing this long after starting never answers
 
 
 class UsageError(Exception):
@@ -156,6 +161,23 @@ def _stdin_reader(ctl: _Control) -> None:
     ctl.keys.put("q")  # EOF: quit
 
 
+def _check_answering(session: RigSession, stop: threading.Event, started: float) -> None:
+    """Every device has sent something within `_ANSWER_S` of starting, or the run stops here
+    with one line naming the silent ones (a bus with no nodes, a camera that never streams)."""
+    while not stop.is_set():
+        silent = [d for d in session.devices if d.health().received == 0]
+        waited = time.monotonic() - started
+        if not silent:
+            return
+        if waited >= _ANSWER_S:
+            names = ", ".join(session.where(d.stream) for d in silent)
+            raise UsageError(
+                f"{names}: no data within {waited:.0f} s of starting; check that it is powered, "
+                "connected and set up as the rig file says"
+            )
+        stop.wait(0.1)
+
+
 def _record_one(
     args: argparse.Namespace,
     rec: Recorder,
@@ -228,10 +250,12 @@ def run(args: argparse.Namespace) -> int:
     summaries: list[EpisodeSummary] = []
     try:
         rec.start()
+        started = time.monotonic()
         print(f"rig started: {session.describe()}", file=sys.stderr)
         if args.warmup > 0:
             print(f"learning device clocks for {args.warmup:.0f} s...", file=sys.stderr)
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
+        _check_answering(session, ctl.stop, started)
         if args.episodes is not None:
             for _ in range(args.episodes):
                 if session.sim is not None:  # start just before a scripted cycle
@@ -239,9 +263,9 @@ def run(args: argparse.Namespace) -> int:
                 if ctl.stop.is_set():
                     break
                 until = time.monotonic() + args.duration
-                summaries.append(_record_one(args, rec, session, calibration, until, ctl, status))
-                print_summary(summaries[-1], sys.stdout)
+                _keep(_record_one(args, rec, session, calibration, until, ctl, status), summaries)
         else:
+            _drop_typed_ahead()
             threading.Thread(target=_stdin_reader, args=(ctl,), daemon=True).start()
             print("Enter: start/stop episode, d: discard last, q: quit", file=sys.stderr)
             while not ctl.stop.is_set():
@@ -255,20 +279,41 @@ def run(args: argparse.Namespace) -> int:
                 if key == "d":
                     _discard(summaries)
                 elif key == "":
-                    summaries.append(
-                        _record_one(args, rec, session, calibration, None, ctl, status)
+                    _keep(
+                        _record_one(args, rec, session, calibration, None, ctl, status), summaries
                     )
-                    print_summary(summaries[-1], sys.stdout)
     finally:
         last = rec.close()
         if last is not None:
-            summaries.append(last)
-            print_summary(last, sys.stdout)
+            _keep(last, summaries)
         if live is not None:
             live.close()
         session.close()
     failed = [s for s in summaries if s.write_error]
     return 1 if failed else 0
+
+
+def _drop_typed_ahead() -> None:
+    """Forget keys typed before the prompt (an Enter pressed while the rig started)."""
+    with contextlib.suppress(OSError, termios.error, ValueError):
+        if sys.stdin.isatty():
+            termios.tcflush(sys.stdin.fileno(), termios.TCIFLUSH)
+
+
+def _keep(summary: EpisodeSummary, summaries: list[EpisodeSummary]) -> None:
+    """Print a finished episode's table; one stopped before it recorded anything (Enter
+    twice, stdin at its end) is removed instead of left on disk as an empty file."""
+    if summary.duration_s < _MIN_EPISODE_S and not summary.write_error:
+        with contextlib.suppress(FileNotFoundError):
+            summary.path.unlink()
+        print(
+            f"episode {summary.path} removed: it stopped after {summary.duration_s:.1f} s, "
+            "before anything was recorded",
+            file=sys.stderr,
+        )
+        return
+    summaries.append(summary)
+    print_summary(summary, sys.stdout)
 
 
 def _discard(summaries: list[EpisodeSummary]) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import queue
 import threading
@@ -23,20 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from uvta.capture.clock import CaptureClock, ClockConfig
-from uvta.capture.faults import MERGE_NS, Faults, FaultWindow, StreamWatch
+from uvta.capture.diagnostics import EpisodeDiagnostics
+from uvta.capture.faults import MERGE_NS, Faults, StreamWatch
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
 from uvta.capture.retarget import messages as retarget_messages
+from uvta.capture.summary import EpisodeSummary, StreamStats, build_summary, device_drops
 from uvta.drivers.base import Device, ExoReading, Health, Sample, TrackerPose
 
-from uvta.archive.schema import (
-    DeviceHealth,
-    Diagnostics,
-    KeyValue,
-    PosesInFrame,
-    SharpaJoints,
-    set_time,
-)
+from uvta.archive.schema import PosesInFrame, SharpaJoints
 from uvta.archive.topics import DIAGNOSTICS
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 
@@ -50,53 +44,11 @@ _PROBLEM_RECENT_NS = 2_000_000_000  # a device message this recent explains a ne
 
 
 @dataclass
-class StreamStats:
-    """What one stream put into the current episode."""
-
-    samples: int = 0
-    first_ns: int | None = None  # capture times, epoch ns
-    last_ns: int | None = None
-
-
-@dataclass
-class EpisodeSummary:
-    """The per-episode table row, also stored as the file's `uvta.summary` metadata."""
-
-    path: Path
-    duration_s: float
-    streams: dict[str, StreamStats]
-    drops: dict[str, int]  # per device: samples the device sent that never arrived
-    problems: list[str]  # one line each: what went wrong and where
-    degraded: bool
-    file_bytes: int
-    write_error: str = ""
-    faults: list[FaultWindow] = field(default_factory=list)  # what was lost, when, how much
-    started_ns: int = 0  # epoch ns the episode opened
-
-    def as_metadata(self) -> dict[str, str]:
-        """Flat string map for the MCAP metadata record."""
-        out = {
-            "duration_s": f"{self.duration_s:.3f}",
-            "degraded": str(self.degraded).lower(),
-            "problems": " | ".join(self.problems),
-            "start_ns": str(self.started_ns),
-        }
-        for name, s in self.streams.items():
-            out[f"samples.{name}"] = str(s.samples)
-        for name, n in self.drops.items():
-            out[f"drops.{name}"] = str(n)
-        out["faults.count"] = str(len(self.faults))
-        out["faults"] = json.dumps([w.as_dict() for w in self.faults], separators=(",", ":"))
-        if self.write_error:
-            out["write_error"] = self.write_error
-        return out
-
-
-@dataclass
 class _Open:
     writer: EpisodeWriter
     start_ns: int
     health_at_start: dict[str, Health]
+    diagnostics: EpisodeDiagnostics
     streams: dict[str, StreamStats] = field(default_factory=lambda: defaultdict(StreamStats))
     problems: list[str] = field(default_factory=list)
     error: str = ""
@@ -143,7 +95,6 @@ class Recorder:
         self._watch: dict[str, StreamWatch] = {}
         self._device_of: dict[str, str] = {}  # sample stream -> device stream
         self._problem: dict[str, tuple[int, str]] = {}  # device -> (epoch ns, last message)
-        self._prev_health: dict[str, Health] = {}
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -198,7 +149,10 @@ class Recorder:
             writer.channel(FINGERTIPS, PosesInFrame, DERIVED_METADATA)
             writer.channel(SHARPA_JOINTS, SharpaJoints, DERIVED_METADATA)
         health = {d.stream: d.health() for d in self.devices}
-        ep = _Open(writer=writer, start_ns=now, health_at_start=health)
+        diagnostics = EpisodeDiagnostics(
+            self.devices, self.clock_state, health, now - self.epoch_offset_ns
+        )
+        ep = _Open(writer=writer, start_ns=now, health_at_start=health, diagnostics=diagnostics)
         ep.crc = {name: h.crc_errors for name, h in health.items()}
         ep.durable = {offset: {} for offset in writer.durable[-1:]}
 
@@ -254,40 +208,41 @@ class Recorder:
         ep.faults.close_all(now)
         if not ep.error:
             with contextlib.suppress(EpisodeWriteError):  # a failing file: reported below
-                self._write_diagnostics(ep, time.monotonic_ns(), self._prev_health)
-        summary = self._summary(ep, now)
+                self._write_diagnostics(ep, time.monotonic_ns())
+        summary = self._summary(ep)
         if not ep.error:
             try:
                 ep.writer.add_metadata("uvta.summary", summary.as_metadata())
                 ep.writer.close()
             except EpisodeWriteError as e:
                 self._fail(ep, e)
-                summary = self._summary(ep, now)
+                summary = self._summary(ep)
         if not ep.writer.closed:  # a file that could not even be salvaged: repair finds it
             ep.writer.abandon()
         with contextlib.suppress(OSError):
             summary.file_bytes = ep.writer.path.stat().st_size
         return summary
 
-    def _summary(self, ep: _Open, now: int) -> EpisodeSummary:
-        """The episode's summary as of `now` (epoch ns); after a write error, of the file."""
-        drops, problems = self._device_report(ep)
-        faults = ep.faults.windows
-        lines = [w.line(ep.start_ns) for w in faults if w.degrades()]
-        problems = ep.problems + lines + problems
-        streams = dict(ep.streams) if ep.salvaged is None else dict(ep.salvaged)
-        return EpisodeSummary(
-            path=ep.writer.path,
-            duration_s=(now - ep.start_ns) / 1e9,
-            streams=streams,
-            drops=drops,
-            problems=problems,
-            degraded=bool(problems) or any(drops.values()) or bool(ep.error),
-            file_bytes=0,
-            write_error=ep.error,
-            faults=list(faults),
-            started_ns=ep.start_ns,
+    def _summary(self, ep: _Open) -> EpisodeSummary:
+        """The episode's summary so far; after a write error, of what the file kept."""
+        return build_summary(
+            ep.writer.path,
+            ep.start_ns,
+            ep.streams if ep.salvaged is None else ep.salvaged,
+            self.devices,
+            ep.health_at_start,
+            ep.faults.windows,
+            ep.problems,
+            ep.error,
         )
+
+    def episode_drops(self) -> dict[str, int]:
+        """Per device, the samples lost in the open episode so far, as its table will count
+        them (empty with no episode open)."""
+        ep = self._episode
+        if ep is None:
+            return {}
+        return device_drops(self.devices, ep.health_at_start, list(ep.faults.windows))
 
     def drain(self, timeout_s: float = 10.0) -> None:
         """Wait until the writer has handled everything enqueued so far."""
@@ -367,7 +322,7 @@ class Recorder:
                         next_poll = now + _POLL_NS
                         self._poll_devices(ep, now)
                     if now >= next_diag:
-                        self._prev_health = self._write_diagnostics(ep, now, self._prev_health)
+                        self._write_diagnostics(ep, now)
                     ep.writer.maybe_flush()
                 except EpisodeWriteError as e:
                     self._fail(ep, e)
@@ -391,12 +346,13 @@ class Recorder:
         if watch is None:
             watch = self._watch[sample.stream] = StreamWatch()
         loss = watch.update(sample.seq, capture)
-        # A gap counts when it lies inside the episode: after its start, or after a sample
-        # already written into it (one the writer's queue held from before the start).
+        # A gap counts when it reaches into the episode: it ends after its start (the part
+        # before is not the episode's), or after a sample already written into it (one the
+        # writer's queue held from before the start).
         if (
             ep is not None
             and loss is not None
-            and (loss[1] >= ep.start_ns or sample.stream in ep.streams)
+            and (capture >= ep.start_ns or sample.stream in ep.streams)
         ):
             self._lost(ep, sample.stream, loss[0], loss[1], capture)
         if ep is None or ep.error:
@@ -459,7 +415,7 @@ class Recorder:
             last = max((s.last_ns or 0 for s in kept.values()), default=0) or ep.start_ns
             w.start_ns, w.lost = last, received - sum(s.samples for s in kept.values())
             ep.faults.close_all(now)
-            return {"uvta.summary": self._summary(ep, now).as_metadata()}
+            return {"uvta.summary": self._summary(ep).as_metadata()}
 
         try:
             ep.writer.salvage(metadata_at)
@@ -476,6 +432,10 @@ class Recorder:
             self._device_of[stream] = device
         t, message = self._problem.get(device, (0, ""))
         recent = message if after - t < _PROBLEM_RECENT_NS else ""
+        if before < ep.start_ns < after and stream not in ep.streams:
+            # a gap across the start: only its part inside the episode counts, shared by time
+            lost = max(1, round(lost * (after - ep.start_ns) / (after - before)))
+            before = ep.start_ns
         ep.faults.samples(stream, lost, before, after, recent)
 
     def _poll_devices(self, ep: _Open, now_mono: int) -> None:
@@ -502,37 +462,8 @@ class Recorder:
                 if watch is not None and watch.capture - w.end_ns > MERGE_NS:
                     ep.faults.close(w, w.end_ns)
 
-    def _write_diagnostics(
-        self, ep: _Open, now_mono: int, prev: dict[str, Health]
-    ) -> dict[str, Health]:
-        msg = Diagnostics()
-        set_time(msg.timestamp, now_mono + self.epoch_offset_ns)
-        current: dict[str, Health] = {}
-        for d in self.devices:
-            h = d.health()
-            current[d.stream] = h
-            before = prev.get(d.stream)
-            rate = (h.received - before.received) if before else 0.0
-            dh = DeviceHealth(
-                name=d.stream,
-                state=h.state,
-                message=h.message,
-                received=h.received,
-                dropped=h.dropped,
-                crc_errors=h.crc_errors,
-                reconnects=h.reconnects,
-                rate_hz=float(rate) * 1e9 / _DIAG_INTERVAL_NS,
-                cpu_fraction=(h.cpu_s - before.cpu_s) if before else 0.0,
-            )
-            cs = self.clock_state(d.stream)
-            if cs is not None:
-                dh.clock_offset_ns, dh.clock_skew_ppm = cs.offset_ns, cs.skew_ppm
-                dh.clock_resets = cs.resets
-            for k, v in sorted(h.extra.items()):
-                dh.extra.append(KeyValue(key=str(k), value=str(v)))
-            msg.devices.append(dh)
-        for w in ep.faults.take_dirty():
-            msg.faults.append(w.to_message())
+    def _write_diagnostics(self, ep: _Open, now_mono: int) -> None:
+        msg = ep.diagnostics.message(now_mono, self.epoch_offset_ns, ep.faults.take_dirty())
         # Logged at the arrival time the writer has reached: a writer running behind must not
         # stamp them ahead of the samples still queued, which the never-decreasing log_time
         # would then clamp forward. With nothing arriving, they are logged now.
@@ -544,32 +475,6 @@ class Recorder:
             log_time + self.epoch_offset_ns,
             now_mono + self.epoch_offset_ns,
         )
-        return current
-
-    def _device_report(self, ep: _Open) -> tuple[dict[str, int], list[str]]:
-        drops: dict[str, int] = {}
-        problems: list[str] = []
-        for d in self.devices:
-            h, h0 = d.health(), ep.health_at_start.get(d.stream, Health())
-            # The driver's count since the start misses drops it saw before the start whose
-            # gap still lies inside the file (queued samples from before the start written
-            # after it); the recorder's own gap count of this device's streams catches those.
-            seen = sum(
-                w.lost
-                for w in ep.faults.windows
-                if w.kind == "samples"
-                and (w.stream == d.stream or w.stream.startswith(d.stream + "/"))
-            )
-            drops[d.stream] = max(h.dropped - h0.dropped, seen)
-            if drops[d.stream]:
-                problems.append(f"{d.stream}: {drops[d.stream]} samples lost")
-            if h.crc_errors > h0.crc_errors:
-                problems.append(f"{d.stream}: {h.crc_errors - h0.crc_errors} corrupt frames")
-            if h.reconnects > h0.reconnects:
-                problems.append(f"{d.stream}: reconnected {h.reconnects - h0.reconnects}x")
-            if h.state not in ("running",):
-                problems.append(f"{d.stream}: {h.state}: {h.message}".rstrip(": "))
-        return drops, problems
 
 
 class _Call:

@@ -52,6 +52,15 @@ class RigSession:
         """One line: what is recording."""
         return ", ".join(d.stream for d in self.devices) + f" ({self.rig_description['source']})"
 
+    def where(self, stream: str) -> str:
+        """A device and where the rig file says it is, e.g. "exo (slcan /dev/ttyACM1)"."""
+        section = self.rig_description.get(stream)
+        if not isinstance(section, dict):
+            return stream
+        keys = {"fsr": ("port",), "exo": ("interface", "channel"), "camera/wrist": ("source",)}
+        place = " ".join(str(section[k]) for k in keys.get(stream, ("backend",)) if k in section)
+        return f"{stream} ({place})" if place else stream
+
     def recorder(
         self,
         calibration: RigCalibration | None,

@@ -5,11 +5,16 @@ from __future__ import annotations
 import time
 from typing import TextIO
 
-from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.recorder import Recorder
+from uvta.capture.summary import EpisodeSummary
 
 
 class StatusLine:
-    """One line of per-device rate and drops, rewritten in place about once a second."""
+    """One line of per-device rate and drops, rewritten in place about once a second.
+
+    While recording, the drops are the open episode's, counted as its table will count them;
+    between episodes, the driver's count since the rig started.
+    """
 
     def __init__(self, out: TextIO, interval_s: float = 1.0) -> None:
         self.out = out
@@ -25,21 +30,27 @@ class StatusLine:
         if now - self._last < self.interval_s:
             return
         self._last = now
-        parts = []
-        for d in rec.devices:
-            h = d.health()
-            t0, n0 = self._prev.get(d.stream, (now, h.received))
-            rate = (h.received - n0) / (now - t0) if now > t0 else 0.0
-            self._prev[d.stream] = (now, h.received)
-            flag = "" if h.state == "running" else f" {h.state.upper()}"
-            parts.append(f"{d.stream} {rate:5.0f}/s drop {h.dropped}{flag}")
-        line = ("REC " if rec.recording else "idle ") + " | ".join(parts)
+        line = self.line(rec, now)
         if self._tty:
             self.out.write("\r\x1b[2K" + line)
             self._shown = True
         elif rec.recording and int(now) % 5 == 0:  # logs: a line every ~5 s
             self.out.write(line + "\n")
         self.out.flush()
+
+    def line(self, rec: Recorder, now: float) -> str:
+        """The line's text as of `now` (time.monotonic()); rates since the previous call."""
+        parts = []
+        episode = rec.episode_drops()
+        for d in rec.devices:
+            h = d.health()
+            t0, n0 = self._prev.get(d.stream, (now, h.received))
+            rate = (h.received - n0) / (now - t0) if now > t0 else 0.0
+            self._prev[d.stream] = (now, h.received)
+            flag = "" if h.state == "running" else f" {h.state.upper()}"
+            drops = episode.get(d.stream, h.dropped)
+            parts.append(f"{d.stream} {rate:5.0f}/s drop {drops}{flag}")
+        return ("REC " if rec.recording else "idle ") + " | ".join(parts)
 
     def clear(self) -> None:
         """End the in-place line before other output."""
@@ -69,8 +80,7 @@ def print_summary(s: EpisodeSummary, out: TextIO) -> None:
     out.write(f"\nepisode {s.path}  {s.duration_s:.1f} s  {_size(s.file_bytes)}  {flag}\n")
     out.write(f"  {'stream':<20}{'samples':>10}{'rate/s':>10}\n")
     for name, st in sorted(s.streams.items()):
-        rate = st.samples / s.duration_s if s.duration_s > 0 else 0.0
-        out.write(f"  {name:<20}{st.samples:>10}{rate:>10.1f}\n")
+        out.write(f"  {name:<20}{st.samples:>10}{s.rate(name):>10.1f}\n")
     out.write(f"  {'device':<20}{'lost':>10}\n")
     for name, n in sorted(s.drops.items()):
         out.write(f"  {name:<20}{n:>10}\n")

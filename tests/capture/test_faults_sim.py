@@ -38,7 +38,7 @@ import numpy as np
 import pytest
 from test_recording import unwrap, wait_for
 from uvta.capture.faults import FaultWindow
-from uvta.capture.recorder import EpisodeSummary
+from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import Sample
 from uvta.drivers.camera import jpeg_problem
 from uvta.drivers.tracker_replay import read_pose_file

@@ -31,7 +31,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 from uvta.capture.messages import MessageBuilder
-from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.recorder import Recorder
+from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import Device, FsrReading, Health, Sample, SampleSink
 from uvta.drivers.camera import jpeg_problem
 from uvta.drivers.exo_codec import ExoCalibration

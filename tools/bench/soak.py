@@ -33,8 +33,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from uvta.capture.recorder import EpisodeSummary, Recorder
+from uvta.capture.recorder import Recorder
 from uvta.capture.setup import RigSession
+from uvta.capture.summary import EpisodeSummary
 from uvta.sim.camera_emulator import prerender_loop
 from uvta.sim.rig import SimOptions, open_sim
 
