@@ -149,8 +149,10 @@ def test_a_writer_behind_reports_the_span_it_wrote(tmp_path: Path) -> None:
         rec.close()
     capture = _fsr_capture_ns(summary.path)
     assert len(capture) == 20_000
-    assert summary.duration_s == pytest.approx((capture[-1] - capture[0]) / S, abs=0.002)
-    assert summary.rate("fsr") == pytest.approx(1000, rel=0.03)
+    span_s = (capture[-1] - capture[0]) / S
+    assert span_s > 20.0
+    assert summary.duration_s == pytest.approx(span_s, abs=0.002)
+    assert summary.rate("fsr") == pytest.approx(20_000 / span_s, rel=1e-3)
     [w] = summary.faults
     assert w.lost == 500
     assert summary.started_ns <= capture[0] <= w.start_ns  # the table's 0 s is the first frame
