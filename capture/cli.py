@@ -28,7 +28,7 @@ from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import DeviceError
 
 from uvta.archive.layout import episode_path, find_unfinished
-from uvta.archive.writer import repair_episode
+from uvta.archive.writer import RepairError, repair_episode
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
@@ -138,7 +138,11 @@ def _live_retarget() -> Callable[[np.ndarray], np.ndarray]:
 
 def _repair_unfinished(root: Path) -> None:
     for path in find_unfinished(root):
-        report = repair_episode(path)
+        try:
+            report = repair_episode(path)
+        except (RepairError, OSError) as e:  # not ours to fix: say so, record on
+            print(f"left unfinished file alone: {e}", file=sys.stderr)
+            continue
         print(
             f"repaired unfinished episode {path} ({report.messages} messages kept, "
             f"{report.lost_tail_bytes} bytes of torn tail dropped; original kept as "

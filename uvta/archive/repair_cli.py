@@ -1,4 +1,5 @@
-"""`uvta-repair`: rebuild the summary and index of episodes whose recorder was killed."""
+"""`uvta-repair`: rebuild the summary and index of episodes whose recorder was killed, or
+whose file has a damaged chunk (every intact chunk around it is kept)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,13 @@ import sys
 from pathlib import Path
 
 from uvta.archive.layout import find_unfinished
-from uvta.archive.writer import is_being_written, is_finished, repair_episode
+from uvta.archive.writer import (
+    RepairError,
+    find_damage,
+    is_being_written,
+    is_finished,
+    repair_episode,
+)
 
 
 def _targets(paths: list[Path]) -> list[Path]:
@@ -26,9 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: repair each unfinished episode named or found under a folder."""
     p = argparse.ArgumentParser(
         prog="uvta-repair",
-        description="Repair MCAP episodes left unfinished by a killed recorder: keeps every "
-        "chunk that reached the disk and rebuilds the summary and index. The original is kept "
-        "beside the repaired file as <name>.mcap.unfinished unless --no-backup.",
+        description="Repair MCAP episodes left unfinished by a killed recorder, or with a "
+        "damaged chunk: keeps every intact chunk and rebuilds the summary and index. The "
+        "original is kept beside the repaired file as <name>.mcap.unfinished unless "
+        "--no-backup. A file that is not MCAP is refused and left as it is (exit code 1).",
     )
     p.add_argument("paths", nargs="+", type=Path, help="episode files or archive folders")
     p.add_argument("--no-backup", action="store_true", help="do not keep the original file")
@@ -43,18 +51,29 @@ def main(argv: list[str] | None = None) -> int:
         if is_being_written(path):
             print(f"{path}: being recorded right now; left alone")
             continue
-        if is_finished(path):
-            print(f"{path}: already complete; nothing to do")
-            continue
         try:
+            damage = find_damage(path) if is_finished(path) else None
+            if damage is not None and not damage.damaged_chunks:
+                print(f"{path}: already complete; nothing to do")
+                continue
             r = repair_episode(path, backup=not args.no_backup)
-        except OSError as e:
-            print(f"{path}: repair failed: {e}", file=sys.stderr)
+        except RepairError as e:
+            print(f"uvta-repair: {e}", file=sys.stderr)
             failed += 1
             continue
+        except OSError as e:
+            print(f"uvta-repair: {path}: repair failed ({e.strerror or e}); the file is left "
+                  "as it was", file=sys.stderr)  # fmt: skip
+            failed += 1
+            continue
+        damaged = (
+            f", {r.damaged_chunks} damaged chunk(s) ({r.damaged_bytes} bytes) skipped"
+            if r.damaged_chunks
+            else ""
+        )
         print(
             f"{path}: repaired, {r.messages} messages on {r.channels} channels kept, "
-            f"{r.lost_tail_bytes} bytes of torn tail dropped"
+            f"{r.lost_tail_bytes} bytes of torn tail dropped{damaged}"
         )
     if not targets:
         print("no unfinished episodes found")
