@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -260,6 +261,11 @@ def _finish_for_devices(args: argparse.Namespace) -> Callable[..., None]:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `uvta-calibrate`."""
     args = build_parser().parse_args(argv)
+    grams = getattr(args, "load_grams", 1.0)
+    if not (grams > 0 and math.isfinite(grams)):  # also refuses nan
+        print(f"uvta-calibrate fsr: --load-grams {grams}: give the weight's mass in grams, "
+              "more than 0", file=sys.stderr)  # fmt: skip
+        return 2
     commands: dict[str, Callable[[argparse.Namespace], int]] = {
         "intrinsics": _intrinsics,
         "extrinsics": _extrinsics,

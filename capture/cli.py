@@ -32,8 +32,10 @@ from uvta.archive.writer import RepairError, repair_episode
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+_MAX_DURATION_S = 3600.0  # an episode or warm-up longer than an hour is a typing mistake
 _MIN_EPISODE_S = 0.5  # an episode stopped sooner holds nothing anyone meant to record
-_ANSWER_S = 3.0  # a device that has sent nothing this long after starting never answers
+_ANSWER_S = 30.0  # a device silent this long after starting never answers (a child process
+# that imports its backend on a starved machine can take many seconds before its first sample)
 
 
 class UsageError(Exception):
@@ -105,8 +107,15 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UsageError("--robot writes simulated robot episodes: use it with --sim")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: must be at least 1")
-    if args.duration <= 0:
-        raise UsageError(f"--duration {args.duration}: must be positive seconds")
+    if not 0 < args.duration <= _MAX_DURATION_S:  # also refuses nan and inf
+        raise UsageError(
+            f"--duration {args.duration}: give the seconds per episode, more than 0 and at "
+            f"most {_MAX_DURATION_S:.0f} (one hour)"
+        )
+    if not 0 <= args.warmup <= _MAX_DURATION_S:
+        raise UsageError(
+            f"--warmup {args.warmup}: give seconds from 0 to {_MAX_DURATION_S:.0f} (default 12)"
+        )
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         probe = args.out / f".write-test-{os.getpid()}"

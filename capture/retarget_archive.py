@@ -27,12 +27,23 @@ from uvta.archive.writer import EpisodeWriter
 from uvta.version import software_version
 
 
+class NotRetargeted(ArchiveError):
+    """An episode with nothing to retarget (a robot episode: no exoskeleton); left as it is."""
+
+
 def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None = None) -> int:
-    """Rewrite one episode with freshly retargeted hand channels; returns frames solved."""
+    """Rewrite one episode with freshly retargeted hand channels; returns frames solved.
+
+    A robot episode (no exoskeleton, its joints are the robot's own) raises NotRetargeted
+    and is not touched.
+    """
     from uvta.ik import SharpaIK, load_exo
 
     path = Path(path)
     ep = open_episode(path)
+    if ep.session.get("embodiment") == "robot" or EXO not in ep.topics():
+        embodiment = ep.session.get("embodiment", "unknown")
+        raise NotRetargeted(f"{path}: {embodiment} episode with no {EXO} to retarget; left as is")
     exo, ik = load_exo(exo_model), SharpaIK(urdf=urdf)
     tmp = path.with_name(path.name + ".retargeting")
     tmp.unlink(missing_ok=True)
@@ -82,6 +93,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--urdf", help="hand URDF to retarget to (default: ik/sharpa_wave.urdf)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        print(f"uvta-retarget: --jobs {args.jobs}: must be at least 1", file=sys.stderr)
+        return 2
+    try:  # the models, once here: a bad file is one line, not a traceback from every worker
+        from uvta.ik import load_exo, load_hand
+
+        load_exo(args.exo_model)
+        load_hand(args.urdf)
+    except ValueError as e:
+        print(f"uvta-retarget: {e}", file=sys.stderr)
+        return 2
     files: list[Path] = []
     for path in args.paths:
         if path.is_dir():
@@ -101,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
             f = jobs[fut]
             try:
                 n = fut.result()
+            except NotRetargeted as e:
+                print(f"[{done}/{len(files)}] {e}")
+                continue
             except ArchiveError as e:
                 failed += 1
                 print(f"[{done}/{len(files)}] skipped: {e}", file=sys.stderr)

@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import signal
 import sys
+import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -20,14 +21,17 @@ from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint
 from uvta.capture.viewer import (
     ViewerError,
     ViewerServer,
+    check_viewer_url,
     connect_viewer,
     has_display,
     new_recording,
     spawn_viewer,
+    viewer_reachable,
 )
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, Episode, open_episode
+from uvta.archive.writer import MAGIC
 
 
 class UsageError(Exception):
@@ -58,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--web", action="store_true", help="serve a web viewer on 127.0.0.1 until Ctrl-C"
     )
     out.add_argument("--url", help="stream to a running viewer, e.g. rerun+http://HOST:9876/proxy")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="let --save replace an existing file that is not an .rrd recording (never an "
+        "episode being reviewed)",
+    )
     return p
 
 
@@ -80,15 +90,45 @@ def _recording(ep: Episode) -> rr.RecordingStream:
     return new_recording(episode_id, f"{s.get('task', '?')} {episode_id}")
 
 
-def _save(episodes: list[Episode], target: Path, out: TextIO) -> None:
+def _save_paths(episodes: list[Episode], target: Path, force: bool) -> list[Path]:
+    """Where --save writes each episode, after refusing anything that would destroy data."""
     if len(episodes) > 1:
-        target.mkdir(parents=True, exist_ok=True)
+        if target.exists() and not target.is_dir():
+            raise UsageError(f"--save {target}: is a file; name a folder for several episodes")
         paths = [target / f"{ep.path.stem}.rrd" for ep in episodes]
     else:
         if target.is_dir():
             raise UsageError(f"--save {target}: is a folder; name the .rrd file to write")
-        target.parent.mkdir(parents=True, exist_ok=True)
         paths = [target]
+    inputs = {ep.path.resolve() for ep in episodes}
+    for path in paths:
+        if path.resolve() in inputs:
+            raise UsageError(f"--save {path}: is an episode being reviewed; name another file")
+        if path.suffix != ".rrd":
+            raise UsageError(f"--save {path}: name a .rrd file to write, e.g. episode.rrd")
+        if not path.is_file():
+            continue
+        with open(path, "rb") as f:
+            is_mcap = f.read(len(MAGIC)) == MAGIC
+        if is_mcap and not force:
+            raise UsageError(f"--save {path}: is an MCAP episode; name another file or add --force")
+    return paths
+
+
+def _writable(folder: Path, flag: str) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise UsageError(
+            f"{flag}: cannot write in {folder} ({e.strerror or e}); choose a writable folder"
+        ) from None
+
+
+def _save(episodes: list[Episode], target: Path, out: TextIO, force: bool = False) -> None:
+    paths = _save_paths(episodes, target, force)
+    _writable(paths[0].parent, f"--save {target}")
     bp = blueprint(live=False)
     for ep, path in zip(episodes, paths, strict=True):
         rec = _recording(ep)
@@ -122,6 +162,10 @@ def _until_interrupted() -> Callable[[], None]:
 def _view(args: argparse.Namespace, episodes: list[Episode], out: TextIO) -> None:
     bp = blueprint(live=False)
     if args.url:
+        if not viewer_reachable(check_viewer_url(args.url), timeout_s=2.0):
+            raise UsageError(
+                f"--url {args.url}: no viewer answers there; start one (`rerun`) or use --web"
+            )
         _stream(episodes, lambda rec: connect_viewer(rec, args.url, bp))
         print(f"sent {len(episodes)} episode(s) to {args.url}", file=out)
     elif args.web:
@@ -161,6 +205,17 @@ def _rates(ep: Episode) -> tuple[float, dict[str, float]]:
     return duration, {k: n / duration if duration > 0 else 0.0 for k, n in sorted(counts.items())}
 
 
+def _damage(ep: Episode) -> str:
+    """Why some of the episode's messages cannot be read (every chunk is read and
+    CRC-checked), or "" when all can."""
+    try:
+        for _ in ep.messages(decode=False):
+            pass
+    except ArchiveError as e:
+        return f"{e}; run uvta-repair on it to keep every intact chunk"
+    return ""
+
+
 def summary_rows(root: Path) -> list[list[str]]:
     """One row per episode under `root`: the columns of `uvta-review --summary`."""
     rows = []
@@ -171,6 +226,7 @@ def summary_rows(root: Path) -> list[list[str]]:
         except ArchiveError as e:
             rows.append([path.stem, "-", "-", "-", "-", "-", "UNREADABLE", "-", size, str(e)])
             continue
+        damage = _damage(ep)
         s, cal = ep.session, ep.calibration
         duration, rates = _rates(ep)
         streams = ", ".join(f"{k} {v:.0f}" for k, v in rates.items())
@@ -180,10 +236,13 @@ def summary_rows(root: Path) -> list[list[str]]:
             flag = "repaired" if "uvta.repair" in ep.metadata else "?"
         else:
             flag = "DEGRADED" if ep.summary.get("degraded") == "true" else "ok"
+        if damage:
+            flag = "DAMAGED"
         cal_id = cal.get("calibration_id") or s.get("calibration_id") or "uncalibrated"
         date = s.get("start_time", "")[:16].replace("T", " ")
         row = [path.stem, s.get("task", "?"), date, f"{duration:.1f} s", streams, lost, flag]
-        rows.append([*row, cal_id, size, ep.summary.get("problems", "")])
+        problems = damage or ep.summary.get("problems", "")
+        rows.append([*row, cal_id, size, problems])
     return rows
 
 
@@ -206,6 +265,11 @@ def print_summary(root: Path, out: TextIO) -> int:
 def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     """Do what the arguments say; returns the exit code."""
     if args.summary is not None:
+        if args.summary.is_file():
+            raise UsageError(
+                f"--summary {args.summary}: is a file; --summary lists the episodes under a "
+                f"folder (to view this one: uvta-review {args.summary})"
+            )
         if not args.summary.is_dir():
             raise UsageError(f"--summary {args.summary}: no such folder")
         print_summary(args.summary, out)
@@ -214,7 +278,7 @@ def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
         raise UsageError("name episode files (FILE.mcap ...) or --summary DIR")
     episodes = [open_episode(p) for p in args.episodes]
     if args.save is not None:
-        _save(episodes, args.save, out)
+        _save(episodes, args.save, out, force=args.force)
     else:
         _view(args, episodes, out)
     return 0

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from uvta.training.config import RunConfig, load_config
 from uvta.training.normalizer import Normalizer
@@ -101,7 +102,7 @@ def load_checkpoint(directory: Path | str, with_training_state: bool = True) -> 
             model = load_file(str(d / "model.safetensors"))
         if with_training_state and (d / "trainer.pt").is_file():
             trainer = torch.load(d / "trainer.pt", weights_only=True, map_location="cpu")
-    except (OSError, ValueError, KeyError, RuntimeError) as e:
+    except (OSError, ValueError, KeyError, RuntimeError, SafetensorError) as e:
         raise CheckpointError(f"{d}: cannot be read ({type(e).__name__}: {e})") from None
     return Checkpoint(d, config, normalizer, manifest, ema, model, trainer)
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
+import torch
 from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.config import ConfigError, load_config
@@ -116,10 +117,44 @@ def inspect(found: EpisodeSet, out: TextIO | None = None) -> None:
         w(f"  {r.reason}\n")
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """One line for a number or device that cannot be meant; a note for an empty config."""
+    for flag, value, least in (
+        ("--holdout", args.holdout, 1),
+        ("--human-episodes", args.human_episodes, 0),
+        ("--epochs", args.epochs, 1),
+        ("--batch-size", args.batch_size, 1),
+        ("--workers", args.workers, 1),
+    ):
+        if value is not None and value < least:
+            raise ValueError(f"{flag} {value}: must be at least {least}")
+    if args.device is not None:
+        try:
+            device = torch.device(args.device)
+        except RuntimeError:
+            raise ValueError(
+                f"--device {args.device}: not a torch device; use cpu, cuda or cuda:N"
+            ) from None
+        if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+            raise ValueError(
+                f"--device {args.device}: torch sees {torch.cuda.device_count()} CUDA GPU(s) "
+                "here; use --device cpu or a GPU that exists"
+            )
+    path = Path(args.config)
+    if path.suffix == ".toml" and path.is_file() and not path.read_text().strip():
+        where = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        print(
+            f"uvta-train: note: config {path} is empty: training the full paper model (every "
+            f"default) on {where}; --config tiny is the CPU smoke run",
+            file=sys.stderr,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of uvta-train."""
     args = build_parser().parse_args(argv)
     try:
+        _check_args(args)
         config = load_config(args.config)
         overrides = {
             k: v
