@@ -125,8 +125,9 @@ class RenderProcessSource(PacedSource):
         return self._proc.pid if self._proc is not None else None
 
     def _open_media(self) -> None:
-        if self._proc is not None:
-            return
+        if self._proc is not None and self._proc.poll() is None:
+            return  # a reopen (after a stall): the renderer is still there
+        self.stop()  # a renderer that died: start a new one
         root = str(Path(__file__).resolve().parents[1])
         env = {
             **os.environ,

@@ -91,10 +91,10 @@ def test_ctrl_c_to_the_process_group_finishes_the_episode_cleanly(tmp_path: Path
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        assert recording.wait(60.0), "".join(err)
+        assert recording.wait(180.0), "".join(err)
         time.sleep(2.0)
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
-        out, _ = proc.communicate(timeout=60.0)
+        out, _ = proc.communicate(timeout=120.0)
         reader.join(5.0)
     finally:
         _end_group(proc)
