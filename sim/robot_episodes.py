@@ -1,13 +1,13 @@
-"""Simulated robot demonstrations: teleoperation episodes of the Sharpa North arm and Wave hand.
+"""Simulated robot episodes: the Wave hand in MuJoCo, written on the robot episode contract.
 
-`uvta-capture --task T --sim --robot` writes episodes in the robot contract (README "Robot
-episodes") from the same scripted task as the human rig, with the fixed scene and start pose
-of robot data collection: one demonstration per episode, only whether the cup is full varies.
-The operator's teleoperation commands are the scene's motion; the robot follows them one
-control period late, and the camera and fingertip sensors observe the robot as it is.
+`uvta-capture --task T --sim --robot` writes demonstrations of the scripted demonstrator
+(uvta.sim.mujoco_controller) in randomised scenes (cup position and fill from the seed);
+`uvta-eval` writes its closed-loop rollouts the same way. Every control period (30 Hz)
+gives one wrist image (the fisheye renderer drawing the simulated poses), the five fingertip
+deformation maps of the MuJoCo contacts, the commanded and measured wrist and hand.
 
 There is no robot wire protocol to emulate here (a lab converts its own teleop logs into
-this contract), so episodes are written as fast as they can be rendered, not in real time;
+this contract), so episodes are written as fast as they simulate, not in real time;
 timestamps are what a live recording would carry.
 """
 
@@ -23,7 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from uvta.sim.scene import WRIST_T_CAMERA, Scene, SceneConfig
+from uvta.sim.mujoco_robot import RolloutLog, SimRobot
+from uvta.sim.mujoco_task import CONTROL_HZ, Layout
+from uvta.sim.scene import WRIST_T_CAMERA
+from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH
 
 from uvta.archive.schema import (
     CompressedImage,
@@ -56,16 +59,13 @@ _NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class RobotSimOptions:
-    """Rates and formats of the simulated robot's logs."""
+    """One simulated robot episode: its scene seed, length and camera size."""
 
-    seed: int = 0
-    duration_s: float = 8.0  # one cycle of the scripted task is 8 s
-    camera_fps: int = 30
+    seed: int = 0  # picks the cup's position and whether it is full (Layout.sample)
+    duration_s: float = 8.0  # one scripted demonstration takes 8 s
     camera_width: int = 640
     camera_height: int = 480
-    tactile_hz: int = 30
-    control_hz: int = 100
-    follow_lag_s: float = 1.0 / 30.0  # the arm and hand reach a command this much later
+    rate_hz: int = CONTROL_HZ  # camera, touch and control are all logged per control period
     # Delivery latency of each log stream (log time - capture time), ns.
     latency_ns: dict[str, int] = field(
         default_factory=lambda: {"camera": 8_000_000, "tactile": 3_000_000, "control": 500_000}
@@ -83,10 +83,6 @@ class RobotEpisode:
     full: bool
 
 
-def _scene(options: RobotSimOptions) -> Scene:
-    return Scene(SceneConfig(seed=options.seed, fixed_layout=True))
-
-
 def _pose_msg(frame: str, m: np.ndarray, ns: int) -> Any:
     msg = PoseInFrame(frame_id=frame)
     set_time(msg.timestamp, ns)
@@ -94,62 +90,46 @@ def _pose_msg(frame: str, m: np.ndarray, ns: int) -> Any:
     return msg
 
 
-def _joints_msg(q: np.ndarray, ns: int, seq: int) -> Any:
+def _joints_msg(q: np.ndarray, ns: int, seq: int, method: str) -> Any:
     msg = SharpaJoints(
         source_seq=seq, names=list(JOINT_NAMES), positions=[float(v) for v in q], success=True
     )
-    msg.method = "teleop"
+    msg.method = method
     set_time(msg.timestamp, ns)
     return msg
 
 
-def _messages(options: RobotSimOptions, t0_ns: int) -> list[tuple[int, int, str, Any]]:
-    """Every message of one episode as (log ns, capture ns, topic, message)."""
-    from uvta.sim.camera_emulator import RenderedSource
-    from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH, WaveTactileEmulator
-
-    scene = _scene(options)
-    lag = options.follow_lag_s
+def log_messages(
+    log: RolloutLog, options: RobotSimOptions, t0_ns: int, method: str = "teleop"
+) -> list[tuple[int, int, str, Any]]:
+    """Every message of one logged rollout as (log ns, capture ns, topic, message)."""
     lat = options.latency_ns
-    rng = np.random.default_rng([options.seed, 21])
     out: list[tuple[int, int, str, Any]] = []
-
-    def add(kind: str, t: float, topic: str, msg: Any) -> None:
-        ns = t0_ns + round(t * _NS)
-        out.append((ns + lat[kind], ns, topic, msg))
-
-    camera = RenderedSource(scene, options.camera_width, options.camera_height, options.camera_fps)
-    for k in range(int(options.duration_s * options.camera_fps)):
-        t = k / options.camera_fps
-        msg = CompressedImage(frame_id=CAMERA, data=camera.render_jpeg(max(t - lag, 0.0)))
-        msg.format = "jpeg"
-        set_time(msg.timestamp, t0_ns + round(t * _NS))
-        add("camera", t, CAMERA_IMAGE, msg)
-    sensors = WaveTactileEmulator(options.seed)
-    for k in range(int(options.duration_s * options.tactile_hz)):
-        t = k / options.tactile_hz
-        maps = sensors.maps(scene.contact_force(max(t - lag, 0.0)))
-        for finger in FINGERS:
-            img = RawImage(frame_id=f"{finger}_tip", width=MAP_WIDTH, height=MAP_HEIGHT)
-            img.encoding, img.step, img.data = "mono8", MAP_WIDTH, maps[finger].tobytes()
-            set_time(img.timestamp, t0_ns + round(t * _NS))
-            add("tactile", t, robot_deformation_topic(finger), img)
     cam_q = matrix_quat(WRIST_T_CAMERA)
-    for k in range(int(options.duration_s * options.control_hz)):
-        t = k / options.control_hz
-        ns = t0_ns + round(t * _NS)
-        command_pose, command_q = scene.wrist_pose(t), scene.joints(t)
-        state_pose = scene.wrist_pose(max(t - lag, 0.0))
-        state_pose[:3, 3] += rng.normal(0.0, 2e-4, 3)  # the arm's tracking error
-        state_q = scene.joints(max(t - lag, 0.0)) + rng.normal(0.0, 2e-3, 22)
-        add("control", t, ROBOT_EE_COMMAND, _pose_msg(WORLD, command_pose, ns))
-        add("control", t, ROBOT_EE_POSE, _pose_msg(WORLD, state_pose, ns))
-        add("control", t, ROBOT_HAND_COMMAND, _joints_msg(command_q, ns, k))
-        add("control", t, ROBOT_HAND_STATE, _joints_msg(state_q, ns, k))
+    for k, s in enumerate(log.steps):
+        ns = t0_ns + round(s.t * _NS)
+
+        def add(kind: str, topic: str, msg: Any, ns: int = ns) -> None:
+            out.append((ns + lat[kind], ns, topic, msg))
+
+        if s.jpeg is not None:
+            img = CompressedImage(frame_id=CAMERA, data=s.jpeg)
+            img.format = "jpeg"
+            set_time(img.timestamp, ns)
+            add("camera", CAMERA_IMAGE, img)
+        for finger in FINGERS:
+            raw = RawImage(frame_id=f"{finger}_tip", width=MAP_WIDTH, height=MAP_HEIGHT)
+            raw.encoding, raw.step, raw.data = "mono8", MAP_WIDTH, s.maps[finger].tobytes()
+            set_time(raw.timestamp, ns)
+            add("tactile", robot_deformation_topic(finger), raw)
+        add("control", ROBOT_EE_COMMAND, _pose_msg(WORLD, s.wrist_command, ns))
+        add("control", ROBOT_EE_POSE, _pose_msg(WORLD, s.wrist, ns))
+        add("control", ROBOT_HAND_COMMAND, _joints_msg(s.joint_command, ns, k, method))
+        add("control", ROBOT_HAND_STATE, _joints_msg(s.joints, ns, k, "measured"))
         tfs = FrameTransforms()
-        fill_transform(tfs.transforms.add(), WORLD, WRIST, state_pose, ns)
+        fill_transform(tfs.transforms.add(), WORLD, WRIST, s.wrist, ns)
         fill_transform(tfs.transforms.add(), WRIST, CAMERA, WRIST_T_CAMERA, ns, cam_q)
-        add("control", t, TF, tfs)
+        add("control", TF, tfs)
     out.sort(key=lambda m: (m[0], m[1]))
     return out
 
@@ -157,10 +137,12 @@ def _messages(options: RobotSimOptions, t0_ns: int) -> list[tuple[int, int, str,
 def session_metadata(
     options: RobotSimOptions, task: str, episode_id: str, operator: str, started: str
 ) -> dict[str, dict[str, str]]:
-    """The `uvta.session` and `uvta.calibration` records of a simulated robot episode."""
+    """The `uvta.session`, `uvta.calibration` and `uvta.scene` records of a simulated robot
+    episode."""
     from uvta.version import software_version
 
-    rig = {"source": "simulated robot (Sharpa North arm, Sharpa Wave hand)", **asdict(options)}
+    rig = {"source": "simulated robot (MuJoCo: Sharpa Wave hand on a floating wrist)",
+           **asdict(options)}  # fmt: skip
     session = {
         "task": task,
         "episode_id": episode_id,
@@ -178,15 +160,22 @@ def session_metadata(
         "calibration_id": "robot-sim",
         "wrist_T_camera": json.dumps(WRIST_T_CAMERA.round(9).tolist()),
     }
-    return {"uvta.session": session, "uvta.calibration": calibration}
+    layout = Layout.sample(options.seed)
+    scene = {"cup_xy": json.dumps(layout.cup_xy.round(6).tolist()),
+             "bowl_xy": json.dumps(layout.bowl_xy.round(6).tolist()),
+             "full": str(layout.full).lower()}  # fmt: skip
+    return {"uvta.session": session, "uvta.calibration": calibration, "uvta.scene": scene}
 
 
-def write_robot_episode(
-    path: Path, options: RobotSimOptions, metadata: dict[str, dict[str, str]]
-) -> RobotEpisode:
-    """Render and write one simulated robot episode to `path`."""
-    t0_ns = time.time_ns()
-    messages = _messages(options, t0_ns)
+def write_log(
+    path: Path,
+    log: RolloutLog,
+    options: RobotSimOptions,
+    metadata: dict[str, dict[str, str]],
+    method: str = "teleop",
+) -> dict[str, int]:
+    """Write one logged rollout as a robot episode at `path`; message counts per topic."""
+    messages = log_messages(log, options, time.time_ns(), method)
     counts: dict[str, int] = {}
     writer = EpisodeWriter(path)
     try:
@@ -195,17 +184,31 @@ def write_robot_episode(
         for log_ns, capture_ns, topic, msg in messages:
             writer.write(topic, msg, log_ns, capture_ns)
             counts[topic] = counts.get(topic, 0) + 1
+        duration = log.steps[-1].t if log.steps else 0.0
         writer.add_metadata(
             "uvta.summary",
-            {"duration_s": f"{options.duration_s:.3f}", "messages": str(len(messages)),
+            {"duration_s": f"{duration:.3f}", "messages": str(len(messages)),
              "degraded": "false"},
         )  # fmt: skip
         writer.close()
     except BaseException:
         writer.abandon()
         raise
-    full = _scene(options).full(0.0)
-    return RobotEpisode(path, options.duration_s, counts, path.stat().st_size, full)
+    return counts
+
+
+def write_robot_episode(
+    path: Path, options: RobotSimOptions, metadata: dict[str, dict[str, str]]
+) -> RobotEpisode:
+    """Simulate one scripted demonstration in the scene of options.seed and write it."""
+    from uvta.sim.mujoco_controller import run_scripted
+
+    robot = SimRobot(options.camera_width, options.camera_height, render=True,
+                     seed=options.seed)  # fmt: skip
+    layout = Layout.sample(options.seed)
+    run_scripted(robot, layout, options.duration_s)
+    counts = write_log(path, robot.log, options, metadata)
+    return RobotEpisode(path, options.duration_s, counts, path.stat().st_size, layout.full)
 
 
 def record_robot_episodes(args: argparse.Namespace) -> int:
@@ -234,7 +237,9 @@ def record_robot_episodes(args: argparse.Namespace) -> int:
 __all__ = [
     "RobotEpisode",
     "RobotSimOptions",
+    "log_messages",
     "record_robot_episodes",
     "session_metadata",
+    "write_log",
     "write_robot_episode",
 ]

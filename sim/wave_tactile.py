@@ -67,6 +67,22 @@ class WaveTactileEmulator:
             out[f] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
         return out
 
+    def maps_at(self, presses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Finger -> (48, 40) uint8 map for point presses: finger -> (k, 3) rows of canonical
+        (u, v) and newtons, each drawn where it presses (a physics engine's contacts)."""
+        out = {}
+        for f in FINGERS:
+            uv = self._uv[f]
+            depth = np.zeros((MAP_HEIGHT, MAP_WIDTH))
+            for u, v, newtons in np.asarray(presses.get(f, np.zeros((0, 3))), float):
+                d2 = (uv[..., 0] - u) ** 2 + (uv[..., 1] - v) ** 2
+                depth += newtons * np.exp(-d2 / (2 * _BLOB_SIGMA**2))
+            img = self._rest[f] + _COUNTS_PER_N * depth
+            img = img + self._noise.normal(0.0, 0.8, img.shape)
+            img[~self._valid[f]] = 0.0
+            out[f] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        return out
+
 
 __all__ = [
     "MAP_HEIGHT",
