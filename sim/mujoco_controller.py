@@ -139,7 +139,9 @@ class ScriptedController:
         if self.decision is None:
             rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
             self.decision = Decision(rise, rise > FULL_RISE)
-            self.wrist_t_cup = np.linalg.inv(self.robot.sim.wrist_pose()) @ self.robot.sim.cup_pose()
+            self.wrist_t_cup = (
+                np.linalg.inv(self.robot.sim.wrist_pose()) @ self.robot.sim.cup_pose()
+            )
         if self.decision.full:
             return self._pour(t, lifted), self._hand()
         return self._put_back(t, lifted)
@@ -183,7 +185,9 @@ class ScriptedController:
         return _lerp_pose(down, away, (t - 5.5) / 1.0), self._hand()
 
 
-def run_scripted(robot: SimRobot, layout: Layout, duration_s: float = DURATION_S) -> ScriptedController:
+def run_scripted(
+    robot: SimRobot, layout: Layout, duration_s: float = DURATION_S
+) -> ScriptedController:
     """Reset `robot` to `layout` and play one scripted demonstration of `duration_s`."""
     robot.reset(layout, start_pose(layout), Q_OPEN)
     ctl = ScriptedController(robot)
@@ -192,5 +196,13 @@ def run_scripted(robot: SimRobot, layout: Layout, duration_s: float = DURATION_S
     return ctl
 
 
-__all__ = ["DURATION_S", "Decision", "Q_OPEN", "R_GRASP", "ScriptedController", "grasp_pose",
-           "run_scripted", "start_pose"]  # fmt: skip
+__all__ = [
+    "DURATION_S",
+    "Q_OPEN",
+    "R_GRASP",
+    "Decision",
+    "ScriptedController",
+    "grasp_pose",
+    "run_scripted",
+    "start_pose",
+]  # fmt: skip

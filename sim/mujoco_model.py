@@ -74,7 +74,7 @@ def _masses(finger: str) -> tuple[float, ...]:
 
 
 def _vec(v: np.ndarray) -> str:
-    return " ".join(f"{x:.6g}" for x in v)
+    return " ".join(f"{x:.10g}" for x in v)
 
 
 def _quat_wxyz(r: np.ndarray) -> str:
@@ -126,7 +126,7 @@ def hand_bodies(hand: HandModel) -> str:
                 f'quat="{_quat_wxyz(step.origin[:3, :3])}" gravcomp="1">',
                 _inertial(masses[k], length),
                 f'<joint name="{name}" type="hinge" axis="{_vec(step.axis)}" '
-                f'range="{lo:.6g} {hi:.6g}" armature="{arm}" frictionloss="{loss}" '
+                f'range="{lo:.10g} {hi:.10g}" armature="{arm}" frictionloss="{loss}" '
                 f'damping="{damp}" limited="true"/>',
             ]
             closes += 1
@@ -143,7 +143,7 @@ def hand_bodies(hand: HandModel) -> str:
         parts += [
             f'<geom name="{pad_geom_name(f)}" type="capsule" fromto="{_vec(a)} {_vec(b)}" '
             f'size="{PAD_RADIUS}" friction="1.2 0.01 0.001" solref="0.01 1" '
-            f'{geom.replace("0.6 0.58 0.56 1", "0.25 0.7 0.3 1")}/>',
+            f"{geom.replace('0.6 0.58 0.56 1', '0.25 0.7 0.3 1')}/>",
             f'<site name="{tip_site_name(f)}" pos="{_vec(tip[:3, 3])}" '
             f'quat="{_quat_wxyz(tip[:3, :3])}" size="0.002"/>',
         ]
@@ -158,7 +158,7 @@ def hand_actuators(hand: HandModel) -> str:
     for i, name in enumerate(hand.joint_names):
         lo, hi = hand.lower[i], hand.upper[i]
         rows.append(f'<position name="{name}" joint="{name}" kp="{joint_kp(name)}" '
-                    f'dampratio="{_DAMP_RATIO}" ctrlrange="{lo:.6g} {hi:.6g}"/>')  # fmt: skip
+                    f'dampratio="{_DAMP_RATIO}" ctrlrange="{lo:.10g} {hi:.10g}"/>')  # fmt: skip
     return "\n".join(rows)
 
 

@@ -102,7 +102,6 @@ class SimRobot:
             int(g): self.sim.model.geom(int(g)).name or f"geom{int(g)}" for g in self.sim.hand_geoms
         }
         self.log = RolloutLog(self.sim.layout)
-        self._image: np.ndarray | None = None
 
     def reset(self, layout: Layout, wrist: np.ndarray, joints: np.ndarray) -> None:
         """A new rollout in `layout`, the hand at rest at `wrist` with `joints`."""
@@ -116,9 +115,9 @@ class SimRobot:
         on_cup, on_table = sim.cup_contacts()
         jpeg = None
         if self.render:
-            self._image = self._renderer.render(sim.time)
-            ok, buf = cv2.imencode(".jpg", self._image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            jpeg = buf.tobytes()
+            image = self._renderer.render(sim.time)
+            jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1]
+            jpeg = jpeg.tobytes()
         self.log.steps.append(StepLog(
             sim.time, wrist_command.copy(), np.asarray(joint_command, float).copy(),
             sim.wrist_pose(), sim.joints(), maps, self.touch.token(maps), sim.cup_pose(),
@@ -136,11 +135,15 @@ class SimRobot:
 
     # -- uvta.training.policy.Controller ------------------------------------------------------
     def observe(self) -> Observation:
-        """Wrist image, raw tactile token, measured wrist pose and joints, now."""
-        if self._image is None:
-            self._image = self._renderer.render(self.sim.time)
+        """Wrist image, raw tactile token, measured wrist pose and joints, now.
+
+        The image is the logged JPEG decoded, as training decodes the recorded one."""
         s = self.last
-        return Observation(self._image, s.token, s.wrist.copy(), s.joints.astype(np.float32))
+        if s.jpeg is not None:
+            image = cv2.imdecode(np.frombuffer(s.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        else:
+            image = self._renderer.render(self.sim.time)
+        return Observation(image, s.token, s.wrist.copy(), s.joints.astype(np.float32))
 
     def execute(self, wrist_targets: np.ndarray, joint_targets: np.ndarray) -> None:
         """Move through the waypoints, one per control period (1/30 s)."""

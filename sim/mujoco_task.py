@@ -128,9 +128,7 @@ class TaskSim:
                                    for f in FINGERS])  # fmt: skip
         self.cup_geom = name(m, mujoco.mjtObj.mjOBJ_GEOM, "cup")
         self.table_geom = name(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
-        self.hand_geoms = np.flatnonzero(
-            np.isin(m.geom_bodyid, np.flatnonzero(self._in_hand()))
-        )
+        self.hand_geoms = np.flatnonzero(np.isin(m.geom_bodyid, np.flatnonzero(self._in_hand())))
         self.layout = Layout(CUP_HOME.copy(), BOWL_AT.copy(), False)
         self.time = 0.0
 
@@ -203,5 +201,17 @@ def _wxyz(r: np.ndarray) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
-__all__ = ["BOWL_HEIGHT", "BOWL_RADIUS", "CONTROL_HZ", "CUP_EMPTY_KG", "CUP_HOME", "Layout",
-           "SUBSTEPS", "TIMESTEP", "TaskSim", "WATER_KG", "build_model", "task_xml"]  # fmt: skip
+__all__ = [
+    "BOWL_HEIGHT",
+    "BOWL_RADIUS",
+    "CONTROL_HZ",
+    "CUP_EMPTY_KG",
+    "CUP_HOME",
+    "SUBSTEPS",
+    "TIMESTEP",
+    "WATER_KG",
+    "Layout",
+    "TaskSim",
+    "build_model",
+    "task_xml",
+]  # fmt: skip

@@ -1,0 +1,207 @@
+"""`uvta-eval`: closed-loop rollouts of a trained policy in the MuJoCo task, scored.
+
+Each rollout is a randomised scene (cup position and fill; scene seeds disjoint from those of
+the simulated demonstrations), the policy running as deployed (uvta.training.policy: 30 Hz,
+16-step chunks of which 8 are executed, 16 DDIM steps), scored on the task's milestones
+(uvta.sim.milestones) and written as a robot episode (reviewable with `uvta-review`). The
+success rate is the paper's Eq. 1-2 (uvta.training.score) with a 95% interval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from uvta.sim.milestones import TASK, Score, score_rollout
+from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_robot import SimRobot
+from uvta.sim.mujoco_task import CONTROL_HZ, Layout
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_log
+from uvta.training.checkpoint import CheckpointError
+from uvta.training.policy import PolicyError, PolicyRunner, RunnerOptions
+from uvta.training.score import success_rate
+
+from uvta.archive.layout import episode_path
+
+#: Evaluation scenes are Layout.sample(EVAL_SEED_BASE + seed * 10_000 + rollout): far from
+#: the demonstration seeds `uvta-capture --robot` uses (seed * 100_003 + episode).
+EVAL_SEED_BASE = 1_000_000_000
+Z95 = 1.959963984540054
+
+
+def wilson_interval(sr_percent: float, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval (percent) of a success rate over n rollouts.
+
+    For pass/fail scores this is the Wilson score interval; a graded score in [0, 1] with mean
+    p has variance at most p (1 - p), so for stage-wise scores it is conservative."""
+    if n <= 0:
+        raise ValueError("no rollouts")
+    p = sr_percent / 100.0
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """How a policy is evaluated."""
+
+    rollouts: int = 20
+    seed: int = 0
+    duration_s: float = 8.0
+    camera_width: int = 640
+    camera_height: int = 480
+    execute_steps: int = 8
+    device: str | None = None
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Scores of every rollout, the success rate (percent) and its 95% interval."""
+
+    scores: list[Score]
+    episodes: list[Path]
+    sr: float
+    ci: tuple[float, float]
+
+
+def scene_seed(seed: int, rollout: int) -> int:
+    """The Layout seed of one evaluation rollout."""
+    return EVAL_SEED_BASE + seed * 10_000 + rollout
+
+
+def _eta(done: int, total: int, elapsed: float) -> str:
+    left = elapsed / max(done, 1) * (total - done)
+    return f"{int(left // 60)}m{int(left % 60):02d}s"
+
+
+def evaluate(
+    policy: Path,
+    out: Path,
+    options: EvalOptions,
+    say: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> EvalResult:
+    """Run and score `options.rollouts` closed-loop rollouts; write each as an episode."""
+    runner_options = RunnerOptions(options.execute_steps, options.seed, options.device)
+    runner = PolicyRunner.load(policy, runner_options)
+    robot = SimRobot(options.camera_width, options.camera_height, render=True, seed=options.seed)
+    n_exec = runner.options.execute_steps
+    updates = math.ceil(options.duration_s * CONTROL_HZ / n_exec)
+    scores: list[Score] = []
+    paths: list[Path] = []
+    t0 = time.monotonic()
+    for i in range(options.rollouts):
+        layout = Layout.sample(scene_seed(options.seed, i))
+        robot.reset(layout, start_pose(layout), Q_OPEN)
+        runner.reset(seed=options.seed * 10_000 + i)
+        for _ in range(updates):
+            chunk = runner.act(robot.observe())
+            robot.execute(chunk.wrist_targets[:n_exec], chunk.joint_targets[:n_exec])
+        score = score_rollout(robot.log)
+        scores.append(score)
+        paths.append(_write(robot, out, policy, options, i, score))
+        sr = float(success_rate([s.score for s in scores]))
+        say(f"rollout {i + 1}/{options.rollouts}  cup {'full ' if layout.full else 'empty'}  "
+            f"{';'.join(score.achieved) or 'none'}  SR so far {sr:.1f}  "
+            f"ETA {_eta(i + 1, options.rollouts, time.monotonic() - t0)}")  # fmt: skip
+    sr = float(success_rate([s.score for s in scores]))
+    return EvalResult(scores, paths, sr, wilson_interval(sr, len(scores)))
+
+
+def _write(
+    robot: SimRobot, out: Path, policy: Path, options: EvalOptions, i: int, score: Score
+) -> Path:
+    now = dt.datetime.now().astimezone()
+    episode_id, path = episode_path(out, TASK, now)
+    sim_options = RobotSimOptions(seed=scene_seed(options.seed, i), duration_s=options.duration_s,
+                                  camera_width=options.camera_width,
+                                  camera_height=options.camera_height)  # fmt: skip
+    meta = session_metadata(sim_options, TASK, episode_id, "uvta-eval",
+                            now.isoformat(timespec="milliseconds"))  # fmt: skip
+    meta["uvta.rollout"] = {
+        "policy": str(policy),
+        "seed": str(options.seed),
+        "rollout": str(i),
+        "milestones": ";".join(score.achieved),
+        "score": str(float(score.score)),
+    }
+    write_log(path, robot.log, sim_options, meta, method="policy")
+    return path
+
+
+def write_table(path: Path, scores: list[Score]) -> None:
+    """The rollouts as a `uvta-score` table (task,rollout,milestones)."""
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "rollout", "milestones"])
+        for i, s in enumerate(scores):
+            w.writerow([TASK, i, ";".join(s.achieved)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: evaluate a policy in simulation and print its success rate."""
+    p = argparse.ArgumentParser(
+        prog="uvta-eval",
+        description="Closed-loop rollouts of a trained policy in the simulated liquid-transfer "
+        "task (MuJoCo), each scored on the milestones contact, draw (lift), transport (the "
+        "right decision for the fill) and dispense (poured into the bowl, or put back), and "
+        "written as a robot episode. Prints the success rate (paper Eq. 1-2) with a 95% "
+        "interval; the rollouts also go to OUT/rollouts.csv for uvta-score.",
+    )
+    p.add_argument("--policy", type=Path, required=True, help="policy or checkpoint folder")
+    p.add_argument("--rollouts", type=int, default=20, help="number of rollouts (20)")
+    p.add_argument("--seed", type=int, default=0, help="picks the scenes and sampling (0)")
+    p.add_argument("--out", type=Path, help="where episodes go (default: POLICY/../eval/seedS)")
+    p.add_argument("--duration", type=float, default=8.0, help="seconds per rollout (8)")
+    p.add_argument("--camera", default="640x480",
+                   help="wrist camera WxH; use the demonstrations' size (640x480)")  # fmt: skip
+    p.add_argument("--device", help="torch device (default: CUDA when available, else CPU)")
+    p.add_argument("--force", action="store_true", help="replace an earlier rollouts.csv")
+    args = p.parse_args(argv)
+    try:
+        width, height = (int(v) for v in args.camera.lower().split("x"))
+    except ValueError:
+        p.error(f"--camera {args.camera!r}: expected WIDTHxHEIGHT, e.g. 640x480")
+    if args.rollouts < 1:
+        p.error(f"--rollouts {args.rollouts}: must be at least 1")
+    if args.duration <= 0:
+        p.error(f"--duration {args.duration}: must be positive seconds")
+    out = args.out or args.policy.resolve().parent / "eval" / f"seed{args.seed}"
+    table = out / "rollouts.csv"
+    if table.exists() and not args.force:
+        print(f"uvta-eval: {table} exists; choose another --out or pass --force", file=sys.stderr)
+        return 2
+    options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
+                          device=args.device)  # fmt: skip
+    try:
+        result = evaluate(args.policy, out, options)
+    except (PolicyError, CheckpointError) as e:
+        print(f"uvta-eval: {e}", file=sys.stderr)
+        return 2
+    write_table(table, result.scores)
+    summary = {"policy": str(args.policy), "seed": args.seed, "rollouts": args.rollouts,
+               "sr": result.sr, "ci95": list(result.ci),
+               "scores": [float(s.score) for s in result.scores],
+               "full": [s.full for s in result.scores]}  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    lo, hi = result.ci
+    print(f"{TASK}  SR {result.sr:.1f}  (95% CI {lo:.1f}-{hi:.1f}, {args.rollouts} rollouts, "
+          f"seed {args.seed})  episodes and rollouts.csv in {out}")  # fmt: skip
+    return 0
+
+
+__all__ = ["EVAL_SEED_BASE", "EvalOptions", "EvalResult", "evaluate", "main", "scene_seed",
+           "wilson_interval", "write_table"]  # fmt: skip
+
+
+if __name__ == "__main__":
+    sys.exit(main())
