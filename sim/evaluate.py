@@ -48,7 +48,9 @@ def wilson_interval(sr_percent: float, n: int, z: float = Z95) -> tuple[float, f
     z2 = z * z
     centre = (p + z2 / (2 * n)) / (1 + z2 / n)
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+    lo = 0.0 if p <= 0.0 else max(0.0, centre - half)  # exact ends, not rounding residue
+    hi = 1.0 if p >= 1.0 else min(1.0, centre + half)
+    return 100.0 * lo, 100.0 * hi
 
 
 @dataclass(frozen=True)

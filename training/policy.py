@@ -7,7 +7,7 @@ decoded with the robot statistics, its 6-D rotations mapped back to SO(3) and it
 targets anchored to the live pose, T_{t+k} = T_t dT_{t,k}; finger targets are absolute
 joints. `run_rollout` hands the first `execute_steps` (8) waypoints of each chunk to a
 `Controller` and replans from the next observation. The tactile head is never used here.
-A simulated robot (uvta.sim.controller) closes the loop without hardware.
+A simulated robot (uvta.sim.mujoco_robot) closes the loop without hardware.
 """
 
 from __future__ import annotations

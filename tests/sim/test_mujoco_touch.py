@@ -16,7 +16,7 @@ from uvta.hand import FINGERS
 def _held_tokens(full: bool) -> np.ndarray:
     """Tokens while the lifted cup is held still (3.6-4.0 s of the scripted demonstration)."""
     robot = SimRobot(render=False)
-    run_scripted(robot, Layout(CUP_HOME + [0.01, -0.01], BOWL_AT, full), duration_s=4.0)
+    run_scripted(robot, Layout(CUP_HOME + np.array([0.01, -0.01]), BOWL_AT, full), duration_s=4.0)
     return np.array([s.token for s in robot.log.steps if 3.6 <= s.t <= 4.0])
 
 
@@ -39,6 +39,7 @@ def test_a_press_lights_the_region_under_it() -> None:
     centres = [(-0.5, 0.5), (0.5, 0.5), (-0.5, -0.5), (0.5, -0.5)]
     for region, (u, v) in enumerate(centres):
         maps = sensors.maps_at({f: np.array([[u, v, 2.0]]) for f in FINGERS})
-        assert all(m.shape == (MAP_HEIGHT, MAP_WIDTH) and m.dtype == np.uint8 for m in maps.values())
+        shapes = {(m.shape, m.dtype) for m in maps.values()}
+        assert shapes == {((MAP_HEIGHT, MAP_WIDTH), np.dtype(np.uint8))}
         lit = vtpm.taxels(maps).reshape(5, 4) - rest
         assert (lit.argmax(1) == region).all(), (region, lit)

@@ -32,19 +32,26 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     ep = open_episode(files[0])
     assert ep.session["embodiment"] == "robot" and ep.session["task"] == "liquid_transfer"
     counts = {t: i.count for t, i in ep.topics().items()}
-    assert counts[CAMERA_IMAGE] == 45
+    # every stream once per 30 Hz control period, plus the starting state
+    assert counts[CAMERA_IMAGE] == 46
     for topic in (ROBOT_EE_POSE, ROBOT_EE_COMMAND, ROBOT_HAND_STATE, ROBOT_HAND_COMMAND):
-        assert counts[topic] == 150
+        assert counts[topic] == 46
     for f in FINGERS:
-        assert counts[robot_deformation_topic(f)] == 45
+        assert counts[robot_deformation_topic(f)] == 46
     log = [m.log_time_ns for m in ep.messages()]
     assert (np.diff(log) >= 0).all()
     cmd = [m.message for m in ep.messages([ROBOT_HAND_COMMAND])]
     assert len(cmd[0].positions) == 22 and cmd[0].names[0] == "thumb_CMC_FE"
-    # the robot follows its commands one control period late
-    state = [m.message for m in ep.messages([ROBOT_HAND_STATE])]
-    lag = np.array(state[100].positions) - np.array(cmd[97].positions)
-    assert np.abs(lag).max() < 0.02
+
+    # the simulated wrist follows its commands closely but not exactly (a soft weld)
+    def xyz(m: object) -> np.ndarray:
+        p = m.message.pose.position  # type: ignore[attr-defined]
+        return np.array([p.x, p.y, p.z])
+
+    want = [xyz(m) for m in ep.messages([ROBOT_EE_COMMAND])]
+    got = [xyz(m) for m in ep.messages([ROBOT_EE_POSE])]
+    err = np.linalg.norm(np.array(want) - np.array(got), axis=1)
+    assert 0.0 < err[1:].max() < 0.01 and np.linalg.norm(want[-1] - want[0]) > 0.05
     assert "robot, cup" in capsys.readouterr().out
 
 

@@ -1,5 +1,5 @@
 """The policy runner: decoding and anchoring maths, robot statistics, seeded sampling, and a
-closed loop of a tiny policy with the simulated controller."""
+closed loop of a tiny policy with the simulated robot (MuJoCo)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
-from uvta.sim.controller import SimulatedController
+from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_robot import SimRobot
+from uvta.sim.mujoco_task import Layout
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 from uvta.training.cache import EpisodeCache, square_rgb
 from uvta.training.checkpoint import save_checkpoint
@@ -159,8 +161,16 @@ def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
                            model.state_dict())  # fmt: skip
 
 
+def sim_robot(seed: int = 0) -> SimRobot:
+    """The MuJoCo robot at the start of a rollout in the scene of `seed`."""
+    robot = SimRobot()
+    layout = Layout.sample(seed)
+    robot.reset(layout, start_pose(layout), Q_OPEN)
+    return robot
+
+
 def test_sampling_is_deterministic_given_a_seed(policy_dir: Path) -> None:
-    obs = SimulatedController().observe()
+    obs = sim_robot().observe()
     a = PolicyRunner.load(policy_dir, RunnerOptions(seed=3, device="cpu"))
     b = PolicyRunner.load(policy_dir, RunnerOptions(seed=3, device="cpu"))
     first, twin = a.act(obs), b.act(obs)
@@ -173,43 +183,48 @@ def test_sampling_is_deterministic_given_a_seed(policy_dir: Path) -> None:
     assert not np.array_equal(first.normalized, other.act(obs).normalized)
 
 
-def test_closed_loop_with_the_simulated_controller(policy_dir: Path) -> None:
+def test_closed_loop_with_the_simulated_robot(policy_dir: Path) -> None:
     runner = PolicyRunner.load(policy_dir, RunnerOptions(device="cpu"))
-    robot = runner.normalizer.stats["robot"]["action"]
-    controller = SimulatedController(lag_s=0.05)
-    plans = run_rollout(runner, controller, steps=3)
-    assert controller.executed == [8, 8, 8] and len(controller.trajectory) == 24
-    assert controller.t == pytest.approx(24 / 30)
+    robot_stats = runner.normalizer.stats["robot"]["action"]
+    robot = sim_robot()
+    plans = run_rollout(runner, robot, steps=3)
+    assert len(robot.log.steps) == 1 + 24  # the start, then 8 executed waypoints per plan
+    assert robot.sim.time == pytest.approx(24 / 30)
+    low, high = robot_stats.low[9:], robot_stats.high[9:]
+    moved = high - low > 1e-6  # joints the demonstration never moved keep a unit range
     for chunk in plans:
         q = chunk.joint_targets
         assert q.shape == (16, 22) and np.isfinite(q).all()
-        assert (q >= robot.low[9:] - 1e-5).all() and (q <= robot.high[9:] + 1e-5).all()
-        assert (q >= JOINT_LOWER - 1e-5).all() and (q <= JOINT_UPPER + 1e-5).all()
+        qm = q[:, moved]
+        assert (qm >= low[moved] - 1e-5).all() and (qm <= high[moved] + 1e-5).all()
         rot = chunk.wrist_targets[:, :3, :3]
         np.testing.assert_allclose(rot.transpose(0, 2, 1) @ rot, np.tile(np.eye(3), (16, 1, 1)),
                                    atol=1e-9)  # fmt: skip
     # Each plan is anchored where the robot stood when it observed.
-    start = controller.trajectory[7][0]
+    start = robot.log.steps[8].wrist
     step = np.linalg.norm(plans[1].wrist_targets[:, :3, 3] - start[:3, 3], axis=1)
-    assert step.max() <= np.linalg.norm(np.maximum(-robot.low[:3], robot.high[:3])) + 1e-6
+    high = np.maximum(-robot_stats.low[:3], robot_stats.high[:3])
+    assert step.max() <= np.linalg.norm(high) + 1e-6
+    # The commands the robot logged are the plans' first waypoints.
+    np.testing.assert_allclose(robot.log.steps[9].wrist_command, plans[1].wrist_targets[0])
+    np.testing.assert_allclose(robot.log.steps[9].joint_command, plans[1].joint_targets[0])
 
 
-def test_simulated_controller_follows_waypoints() -> None:
-    exact, lagged = SimulatedController(), SimulatedController(lag_s=0.1)
-    target = exact.wrist_pose.copy()
+def test_simulated_robot_follows_waypoints() -> None:
+    robot = sim_robot()
+    start = robot.last.wrist.copy()
+    target = start.copy()
     target[:3, 3] += [0.03, 0.0, 0.0]
-    target[:3, :3] = target[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix()
-    q = np.clip(exact.joints + 0.2, JOINT_LOWER, JOINT_UPPER)
-    start = lagged.wrist_pose.copy()
-    for c in (exact, lagged):
-        c.execute(target[None], q[None])
-    np.testing.assert_allclose(exact.wrist_pose, target, atol=1e-9)
-    np.testing.assert_allclose(exact.joints, q)
-    moved = lagged.wrist_pose[0, 3] - start[0, 3]
-    assert 0.0 < moved < 0.03  # a first-order lag: part of the way in one period
-    obs = lagged.observe()
+    q = np.clip(Q_OPEN + 0.2, JOINT_LOWER, JOINT_UPPER)
+    robot.execute(target[None], q[None])
+    moved = robot.last.wrist[0, 3] - start[0, 3]
+    assert 0.0 < moved < 0.03  # the arm's soft tracking: part of the way in one period
+    robot.execute(np.repeat(target[None], 15, 0), np.repeat(q[None], 15, 0))
+    np.testing.assert_allclose(robot.last.wrist[:3, 3], target[:3, 3], atol=2e-3)
+    np.testing.assert_allclose(robot.last.joints, q, atol=0.05)
+    obs = robot.observe()
     assert obs.image.shape == (480, 640, 3) and obs.tactile.shape == (20,)
-    np.testing.assert_allclose(obs.wrist_pose, lagged.wrist_pose)
+    np.testing.assert_allclose(obs.wrist_pose, robot.last.wrist)
 
 
 def test_a_policy_without_robot_statistics_is_refused(tmp_path: Path) -> None:

@@ -1,0 +1,110 @@
+"""`uvta-eval` on a tiny trained policy: N scored rollouts, each a readable robot episode, and a
+table that `uvta-score` reads to the same success rate."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from uvta.sim.evaluate import main
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
+from uvta.training.cache import EpisodeCache
+from uvta.training.checkpoint import save_checkpoint
+from uvta.training.config import load_config
+from uvta.training.dataset import UVTADataset, fit_normalizer, load_episodes
+from uvta.training.model import UVTAPolicy
+from uvta.training.score import main as score_main
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import CAMERA_IMAGE, ROBOT_EE_COMMAND, ROBOT_HAND_COMMAND
+
+TINY = load_config("tiny")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    """The tiny model is overhead-bound: one thread is faster and steadier on a shared CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny policy trained for a few steps on one MuJoCo robot demonstration."""
+    root = tmp_path_factory.mktemp("eval_policy")
+    options = RobotSimOptions(seed=4, duration_s=2.0, camera_width=320, camera_height=240)
+    meta = session_metadata(options, "liquid_transfer", "ep0", "sim", "2026-12-17T10:00:00")
+    write_robot_episode(root / "archives" / "ep0.mcap", options, meta)
+    cache = EpisodeCache(root / "cache", image_size=TINY.model.image_size)
+    episodes = load_episodes([root / "archives"], cache, progress=lambda _: None).episodes
+    normalizer = fit_normalizer(episodes)
+    data = UVTADataset(episodes, normalizer)
+    torch.manual_seed(0)
+    model = UVTAPolicy(TINY.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    g = np.random.default_rng(0)
+    for _ in range(3):
+        loss = model.loss(data.__getitems__(g.integers(0, len(data), 16).tolist()))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return save_checkpoint(root / "run" / "policy", TINY, normalizer, {"episodes": []},
+                           model.state_dict())  # fmt: skip
+
+
+def test_eval_writes_n_scored_rollout_episodes(
+    policy: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "eval"
+    args = ["--policy", str(policy), "--rollouts", "3", "--seed", "2", "--duration", "1",
+            "--camera", "320x240", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr()
+    assert "rollout 3/3" in printed.err and "SR so far" in printed.err and "ETA" in printed.err
+    files = find_episodes(out)
+    assert len(files) == 3
+    summary = json.loads((out / "summary.json").read_text())
+    rows = (out / "rollouts.csv").read_text().splitlines()
+    assert rows[0] == "task,rollout,milestones" and len(rows) == 4
+    by_rollout = {}
+    for f in files:
+        ep = open_episode(f)
+        assert ep.session["embodiment"] == "robot" and ep.session["task"] == "liquid_transfer"
+        meta = ep.metadata["uvta.rollout"]
+        by_rollout[int(meta["rollout"])] = meta
+        counts = {t: i.count for t, i in ep.topics().items()}
+        # 1 s at 30 Hz needs ceil(30 / 8) = 4 plans of 8 executed steps; plus the first state
+        assert counts[CAMERA_IMAGE] == counts[ROBOT_EE_COMMAND] == 33
+        cmd = next(iter(ep.messages([ROBOT_HAND_COMMAND]))).message
+        assert cmd.method in ("policy", "teleop") and len(cmd.positions) == 22
+    assert sorted(by_rollout) == [0, 1, 2]
+    for i, row in enumerate(rows[1:]):
+        assert row == f"liquid_transfer,{i},{by_rollout[i]['milestones']}"
+        assert float(by_rollout[i]["score"]) == summary["scores"][i]
+    lo, hi = summary["ci95"]
+    assert lo <= summary["sr"] <= hi and hi > lo
+    assert f"SR {summary['sr']:.1f}" in printed.out
+    # uvta-score reads the same table to the same rate
+    assert score_main([str(out / "rollouts.csv"), "--tasks", "liquid_transfer"]) == 0
+    assert f"SR {summary['sr']:5.1f}  (3 rollouts)" in capsys.readouterr().out
+
+
+def test_eval_refuses_to_overwrite_and_bad_policies(
+    policy: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "rollouts.csv").write_text("keep me")
+    args = ["--policy", str(policy), "--rollouts", "1", "--out", str(tmp_path)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--force" in err and err.count("\n") == 1
+    assert (tmp_path / "rollouts.csv").read_text() == "keep me"
+    assert main(["--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "not a checkpoint" in err and err.count("\n") == 1
