@@ -119,6 +119,19 @@ def evaluate(
     return EvalResult(scores, paths, sr, wilson_interval(sr, len(scores)))
 
 
+def scripted_ceiling(rollouts: int, seed: int, duration_s: float = 8.0) -> EvalResult:
+    """The scripted demonstrator's success on the same scenes `evaluate` uses (the ceiling)."""
+    from uvta.sim.mujoco_controller import run_scripted
+
+    robot = SimRobot(render=False, seed=seed)
+    scores = []
+    for i in range(rollouts):
+        run_scripted(robot, Layout.sample(scene_seed(seed, i)), duration_s)
+        scores.append(score_rollout(robot.log))
+    sr = float(success_rate([s.score for s in scores]))
+    return EvalResult(scores, [], sr, wilson_interval(sr, rollouts))
+
+
 def _write(
     robot: SimRobot, out: Path, policy: Path, options: EvalOptions, i: int, score: Score
 ) -> Path:

@@ -8,8 +8,11 @@ action chunks with the EMA weights (uvta.training.evaluate). Prints mean +- std 
 normalised action error (all 31 dims), the wrist translation error (mm) and the joint error
 (rad), the action error again with the observations shuffled between held-out frames (a
 policy that uses its inputs gets worse; one that ignores them does not), and writes every
-run's numbers to --report as JSON. The numbers are what they are:
-the task is not tuned to order them.
+run's numbers to --report as JSON. With `--eval N` every trained policy also runs N closed-loop
+rollouts in the MuJoCo task (uvta.sim.evaluate, the same scenes for every variant and seed)
+and the table gains its success rate (mean +- std over seeds, and the 95% interval of all
+its rollouts pooled), with the scripted demonstrator's rate on those scenes as the ceiling.
+The numbers are what they are: the task is not tuned to order them.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from uvta.sim.evaluate import EvalOptions, evaluate, scripted_ceiling, wilson_interval
 from uvta.training.config import load_config
 from uvta.training.train import ABLATIONS, TrainOptions, train
 
@@ -61,7 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-frames", type=int, default=512)
     p.add_argument("--cache", type=Path, help="processed-episode cache")
     p.add_argument("--report", type=Path, default=Path("ablations.json"))
+    p.add_argument("--eval", type=int, default=0, help="closed-loop rollouts per policy (0)")
+    p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
+    p.add_argument("--eval-out", type=Path, help="keep the rollout episodes here")
     args = p.parse_args(argv)
+    width, height = (int(v) for v in args.camera.lower().split("x"))
     if args.threads:
         torch.set_num_threads(args.threads)
     base = load_config(args.config)
@@ -108,14 +116,27 @@ def main(argv: list[str] | None = None) -> int:
                     "final_loss": result.last_loss["loss"],
                     "minutes": (time.monotonic() - t0) / 60,
                 }
+                if args.eval:
+                    where = (args.eval_out or Path(tmp)) / f"{v}_{seed}_eval"
+                    opts = EvalOptions(args.eval, seed, camera_width=width, camera_height=height)
+                    ev = evaluate(result.policy_dir, where, opts, say=lambda _m: None)
+                    row |= {"sr": ev.sr, "ci95": list(ev.ci),
+                            "scores": [float(s.score) for s in ev.scores]}  # fmt: skip
                 runs.append(row)
                 print(
                     f"{v:<24} seed {seed}: action error {row['normalised_mse']:.4f}, wrist "
                     f"{row['wrist_mm']:.1f} mm, joints {row['joints_rad']:.4f} rad "
-                    f"({row['minutes']:.1f} min; {row['shuffled_mse']:.4f} with inputs shuffled)",
+                    f"({row['minutes']:.1f} min; {row['shuffled_mse']:.4f} with inputs shuffled)"
+                    + (f", SR {row['sr']:.1f}" if args.eval else ""),
                     file=sys.stderr,
                     flush=True,
                 )
+    ceiling = None
+    if args.eval:
+        seeds = sorted({r["seed"] for r in runs})
+        ceiling = [scripted_ceiling(args.eval, s) for s in seeds]
+        runs.append({"variant": "scripted_demonstrator", "seeds": seeds,
+                     "sr": [c.sr for c in ceiling]})  # fmt: skip
     args.report.write_text(json.dumps(runs, indent=1))
     print(
         f"\n{args.config} config, {args.epochs} epochs, lr {base.train.lr:g}, batch "
@@ -124,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{'variant':<24}{'seeds':>6}{'action error (norm.)':>24}{'wrist mm':>18}"
         f"{'joints rad':>20}{'inputs shuffled':>24}"
+        + (f"{'SR':>16}{'95% CI':>14}" if args.eval else "")
     )
     for v in variants:
         rows = [r for r in runs if r["variant"] == v]
@@ -132,10 +154,19 @@ def main(argv: list[str] | None = None) -> int:
             x = np.array([r[key] for r in rows])
             return f"{x.mean():.{digits}f} +- {x.std(ddof=1) if len(x) > 1 else 0.0:.{digits}f}"
 
+        sr = ""
+        if args.eval:
+            pooled = [x for r in rows for x in r["scores"]]
+            lo, hi = wilson_interval(100.0 * float(np.mean(pooled)), len(pooled))
+            sr = f"{ms('sr', 1):>16}{f'{lo:.0f}-{hi:.0f}':>14}"
         print(
             f"{v:<24}{len(rows):>6}{ms('normalised_mse', 4):>24}{ms('wrist_mm', 1):>18}"
-            f"{ms('joints_rad', 4):>20}{ms('shuffled_mse', 4):>24}"
+            f"{ms('joints_rad', 4):>20}{ms('shuffled_mse', 4):>24}{sr}"
         )
+    if ceiling:
+        srs = np.array([c.sr for c in ceiling])
+        print(f"{'scripted demonstrator':<24}{len(srs):>6}{'':>86}"
+              f"{f'{srs.mean():.1f} +- {srs.std():.1f}':>16}   (ceiling, same scenes)")  # fmt: skip
     return 0
 
 
