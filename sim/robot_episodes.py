@@ -81,6 +81,7 @@ class RobotEpisode:
     counts: dict[str, int]
     file_bytes: int
     full: bool
+    milestones: tuple[str, ...] = ()  # what the demonstrator achieved (uvta.sim.milestones)
 
 
 def _pose_msg(frame: str, m: np.ndarray, ns: int) -> Any:
@@ -201,14 +202,18 @@ def write_robot_episode(
     path: Path, options: RobotSimOptions, metadata: dict[str, dict[str, str]]
 ) -> RobotEpisode:
     """Simulate one scripted demonstration in the scene of options.seed and write it."""
+    from uvta.sim.milestones import score_rollout
     from uvta.sim.mujoco_controller import run_scripted
 
     robot = SimRobot(options.camera_width, options.camera_height, render=True,
                      seed=options.seed)  # fmt: skip
     layout = Layout.sample(options.seed)
     run_scripted(robot, layout, options.duration_s)
-    counts = write_log(path, robot.log, options, metadata)
-    return RobotEpisode(path, options.duration_s, counts, path.stat().st_size, layout.full)
+    score = score_rollout(robot.log)
+    record = {"milestones": ";".join(score.achieved), "score": str(float(score.score))}
+    counts = write_log(path, robot.log, options, {**metadata, "uvta.demonstration": record})
+    return RobotEpisode(path, options.duration_s, counts, path.stat().st_size, layout.full,
+                        score.achieved)  # fmt: skip
 
 
 def record_robot_episodes(args: argparse.Namespace) -> int:
@@ -227,7 +232,8 @@ def record_robot_episodes(args: argparse.Namespace) -> int:
         ep = write_robot_episode(path, options, metadata)
         print(
             f"\nepisode {ep.path}  {ep.duration_s:.1f} s  {ep.file_bytes / 1e6:.1f} MB  "
-            f"robot, cup {'full' if ep.full else 'empty'}"
+            f"robot, cup {'full' if ep.full else 'empty'}, demonstrator reached "
+            f"{ep.milestones[-1] if ep.milestones else 'no milestone'}"
         )
         for topic, count in sorted(ep.counts.items()):
             print(f"  {topic:<36}{count:>8}")

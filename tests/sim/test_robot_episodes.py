@@ -31,6 +31,8 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     assert len(files) == 2 and all("liquid_transfer" in str(f) for f in files)
     ep = open_episode(files[0])
     assert ep.session["embodiment"] == "robot" and ep.session["task"] == "liquid_transfer"
+    assert ep.metadata["uvta.scene"]["full"] in ("true", "false")
+    assert ep.metadata["uvta.demonstration"]["score"] == "0.0"  # 1.5 s: before the grasp
     counts = {t: i.count for t, i in ep.topics().items()}
     # every stream once per 30 Hz control period, plus the starting state
     assert counts[CAMERA_IMAGE] == 46
