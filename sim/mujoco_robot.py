@@ -129,7 +129,14 @@ class SimRobot:
         return self.log.steps[-1]
 
     def step(self, wrist: np.ndarray, joints: np.ndarray) -> None:
-        """Command one waypoint, simulate one control period, log it."""
+        """Command one waypoint, simulate one control period, log it.
+
+        A log entry pairs the state measured at its time with the command issued then (the
+        one the next period executes); the newest entry holds the last command until the
+        next step, as a robot holds its last command."""
+        now = self.log.steps[-1]
+        now.wrist_command = np.asarray(wrist, float).copy()
+        now.joint_command = np.asarray(joints, float).copy()
         self.sim.step(wrist, joints)
         self._record(wrist, joints)
 

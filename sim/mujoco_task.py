@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 from uvta.sim.mujoco_model import default_hand, hand_actuators, hand_bodies, pad_geom_name
 from uvta.sim.scene import CUP_HEIGHT, CUP_RADIUS
 
@@ -197,8 +196,9 @@ class TaskSim:
 
 
 def _wxyz(r: np.ndarray) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(r).as_quat()
-    return np.array([w, x, y, z])
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).reshape(9))
+    return q
 
 
 __all__ = [
