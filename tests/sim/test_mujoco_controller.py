@@ -10,6 +10,7 @@ from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 
 SCENES = 10
+DURATION_S = 6.2  # both endings are complete by then (pour at 5.7 s, let go by 5.8 s)
 
 
 def test_scripted_controller_succeeds_in_randomised_scenes() -> None:
@@ -19,7 +20,7 @@ def test_scripted_controller_succeeds_in_randomised_scenes() -> None:
     assert len({tuple(lay.cup_xy.round(4)) for lay in layouts}) == SCENES
     wins = 0
     for lay in layouts:
-        ctl = run_scripted(robot, lay)
+        ctl = run_scripted(robot, lay, DURATION_S)
         assert ctl.decision is not None and ctl.decision.full == lay.full
         wins += score_rollout(robot.log).score == Fraction(1)
     assert wins >= 0.9 * SCENES

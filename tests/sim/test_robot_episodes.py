@@ -45,7 +45,8 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     cmd = [m.message for m in ep.messages([ROBOT_HAND_COMMAND])]
     assert len(cmd[0].positions) == 22 and cmd[0].names[0] == "thumb_CMC_FE"
 
-    # the simulated wrist follows its commands closely but not exactly (a soft weld)
+    # the simulated wrist follows its commands closely but not exactly: each command is paired
+    # with the state it starts from, and the arm's weld is soft
     def xyz(m: object) -> np.ndarray:
         p = m.message.pose.position  # type: ignore[attr-defined]
         return np.array([p.x, p.y, p.z])
@@ -53,7 +54,7 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     want = [xyz(m) for m in ep.messages([ROBOT_EE_COMMAND])]
     got = [xyz(m) for m in ep.messages([ROBOT_EE_POSE])]
     err = np.linalg.norm(np.array(want) - np.array(got), axis=1)
-    assert 0.0 < err[1:].max() < 0.01 and np.linalg.norm(want[-1] - want[0]) > 0.05
+    assert 0.0 < err[1:].max() < 0.02 and np.linalg.norm(want[-1] - want[0]) > 0.05
     assert "robot, cup" in capsys.readouterr().out
 
 
