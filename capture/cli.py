@@ -28,7 +28,7 @@ from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import DeviceError
 
 from uvta.archive.layout import episode_path, find_unfinished
-from uvta.archive.writer import RepairError, repair_episode
+from uvta.archive.repair import RepairError, repair_episode
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")

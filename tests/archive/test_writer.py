@@ -13,8 +13,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from uvta.archive.layout import find_unfinished
+from uvta.archive.repair import repair_episode
 from uvta.archive.schema import CompressedImage, FsrSample, set_time
-from uvta.archive.writer import EpisodeFileConfig, EpisodeWriter, is_finished, repair_episode
+from uvta.archive.writer import EpisodeFileConfig, EpisodeWriter, is_finished
 
 
 def read_all(path: Path) -> list[tuple[str, int, int, object]]:

@@ -42,6 +42,7 @@ from uvta.sim.rig import SimOptions, open_sim
 from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, SceneConfig
 
 from uvta.archive.layout import find_unfinished
+from uvta.archive.repair import repair_episode
 from uvta.archive.topics import (
     CAMERA_IMAGE,
     DIAGNOSTICS,
@@ -51,7 +52,7 @@ from uvta.archive.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
-from uvta.archive.writer import is_finished, repair_episode
+from uvta.archive.writer import is_finished
 from uvta.rig_calibration import RigCalibration
 
 EPISODE_S = 3.0

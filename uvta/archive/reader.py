@@ -259,6 +259,15 @@ def _why(e: BaseException) -> str:
     return f"{name}: {detail}" if detail else name
 
 
+def read_summary(stream: Any) -> Any:
+    """The summary section of an MCAP stream (CRC-checked), or None when it has none or it
+    cannot be read (an unfinished or damaged file)."""
+    try:
+        return SeekingReader(stream, validate_crcs=True).get_summary()
+    except _DAMAGE:
+        return None
+
+
 def open_episode(path: Path | str) -> Episode:
     """Open and check one episode file; raises ArchiveError with a one-line reason."""
     return Episode(Path(path))

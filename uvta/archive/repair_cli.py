@@ -8,13 +8,8 @@ import sys
 from pathlib import Path
 
 from uvta.archive.layout import find_unfinished
-from uvta.archive.writer import (
-    RepairError,
-    find_damage,
-    is_being_written,
-    is_finished,
-    repair_episode,
-)
+from uvta.archive.repair import RepairError, find_damage, repair_episode
+from uvta.archive.writer import is_being_written, is_finished
 
 
 def _targets(paths: list[Path]) -> list[Path]:
