@@ -164,7 +164,8 @@ def test_inspect_prints_embodiments_ranges_and_rejects(
                  "--cache", str(tmp_path / "c")])  # fmt: skip
     assert code == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[2].split() == ["robot", "3", "360", "12.0"]
+    # three 4 s episodes of 121 frames each: the starting state and 120 control periods
+    assert out.splitlines()[2].split() == ["robot", "3", "363", "12.1"]
     assert "normalisation ranges" in out and "VTPM deformation" in out
     assert "rejected: 1" in out and "broken.mcap" in out
     buf = io.StringIO()
