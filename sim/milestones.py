@@ -20,10 +20,13 @@ from dataclasses import dataclass
 from fractions import Fraction
 
 import numpy as np
+from uvta.sim.mujoco_model import pad_geom_name
 from uvta.sim.mujoco_robot import RolloutLog
 from uvta.sim.mujoco_task import BOWL_HEIGHT, BOWL_RADIUS, CONTROL_HZ
 from uvta.sim.scene import CUP_HEIGHT
 from uvta.training.score import MILESTONES, rollout_score
+
+from uvta.hand import FINGERS
 
 TASK = "liquid_transfer"
 KEYS = tuple(MILESTONES[TASK])  # contact, draw, transport, dispense
@@ -34,7 +37,8 @@ NEAR_BOWL_M = BOWL_RADIUS + 0.06  # the cup's axis this close to the bowl's: at 
 POUR_TILT_DEG = 75.0
 UPRIGHT_DEG = 20.0
 HOME_M = 0.05
-_FINGER_PADS = ("index_pad", "middle_pad", "ring_pad", "little_pad")
+_THUMB_PAD = pad_geom_name("thumb")
+_FINGER_PADS = tuple(pad_geom_name(f) for f in FINGERS[1:])
 
 
 @dataclass(frozen=True)
@@ -66,7 +70,7 @@ def score_rollout(log: RolloutLog) -> Score:
     bowl = np.asarray(lay.bowl_xy, float)
     home = np.asarray(lay.cup_xy, float)
     achieved: list[str] = []
-    grip = np.array([("thumb_pad" in s.hand_on_cup) and any(p in s.hand_on_cup
+    grip = np.array([(_THUMB_PAD in s.hand_on_cup) and any(p in s.hand_on_cup
                      for p in _FINGER_PADS) for s in steps])  # fmt: skip
     i = _run_end(grip, round(CONTACT_S * CONTROL_HZ))
     if i < 0:
