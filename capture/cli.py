@@ -175,8 +175,9 @@ def _stdin_reader(ctl: _Control) -> None:
 
 
 def _check_answering(session: RigSession, stop: threading.Event, started: float) -> None:
-    """Every device has sent something within `_ANSWER_S` of starting, or the run stops here
-    with one line naming the silent ones (a bus with no nodes, a camera that never streams)."""
+    """Every device of the rig file has sent something within `_ANSWER_S` of starting, or the
+    run stops here with one line naming the silent ones (a bus with no nodes, a camera that
+    never streams)."""
     while not stop.is_set():
         silent = [d for d in session.devices if d.health().received == 0]
         waited = time.monotonic() - started
@@ -268,7 +269,8 @@ def run(args: argparse.Namespace) -> int:
         if args.warmup > 0:
             print(f"learning device clocks for {args.warmup:.0f} s...", file=sys.stderr)
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
-        _check_answering(session, ctl.stop, started)
+        if session.sim is None:  # the simulated rig's emulators are ours, not a user's cable
+            _check_answering(session, ctl.stop, started)
         if args.episodes is not None:
             for _ in range(args.episodes):
                 if session.sim is not None:  # start just before a scripted cycle

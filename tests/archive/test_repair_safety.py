@@ -56,14 +56,14 @@ def test_a_file_that_is_not_mcap_is_refused_and_nothing_is_written(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.mcap"]
 
 
-def _damage_a_middle_chunk(path: Path) -> tuple[int, int]:
-    """Zero 64 bytes inside the compressed data of the middle chunk; returns the log-time
-    range (first, last) that chunk held, as the file's own chunk index says."""
+def _damage_a_middle_chunk(path: Path, which: str = "middle") -> tuple[int, int]:
+    """Zero 64 bytes inside the compressed data of the middle (or first) chunk; returns the
+    log-time range (first, last) that chunk held, as the file's own chunk index says."""
     with open(path, "rb") as f:
         chunks = sorted(
             make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset
         )  # type: ignore[union-attr]
-    c = chunks[len(chunks) // 2]
+    c = chunks[len(chunks) // 2 if which == "middle" else 0]
     at = c.chunk_start_offset + c.chunk_length // 2
     with open(path, "r+b") as f:
         f.seek(at)
@@ -71,12 +71,13 @@ def _damage_a_middle_chunk(path: Path) -> tuple[int, int]:
     return c.message_start_time, c.message_end_time
 
 
+@pytest.mark.parametrize("which", ["middle", "first"])  # the first holds the channel record
 def test_a_damaged_chunk_is_skipped_and_every_intact_one_kept(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    which: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path = tmp_path / "ep.mcap"
     _episode(path)
-    first, last = _damage_a_middle_chunk(path)
+    first, last = _damage_a_middle_chunk(path, which)
     assert last - first + 1 > 20
     with pytest.raises(ArchiveError, match="damaged"):
         list(open_episode(path).messages())

@@ -22,9 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from mcap.data_stream import RecordBuilder
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
 from mcap.records import (
     Attachment,
     AttachmentIndex,
@@ -455,15 +454,21 @@ def _check_magic(path: Path) -> None:
 
 
 def _known_channels(mm: mmap.mmap) -> tuple[dict[int, Schema], dict[int, Channel]]:
-    """Schemas and channels of a finished file's summary (they also name channels whose
-    records were in a damaged chunk); empty for an unfinished file."""
-    try:
-        summary = SeekingReader(io.BytesIO(mm), validate_crcs=True).get_summary()
-    except (McapError, ValueError, KeyError, struct.error, EndOfFile):
-        summary = None
-    if summary is None:
+    """Schemas and channels of a finished file's summary section (they also name channels
+    whose records were in a damaged chunk); empty for an unfinished file."""
+    footer = len(mm) - len(MAGIC) - 29  # opcode, length, 2 x u64, u32 crc
+    if footer <= len(MAGIC) or mm[footer] != Opcode.FOOTER or not _ends_with_magic(mm):
         return {}, {}
-    return dict(summary.schemas), dict(summary.channels)
+    (start,) = struct.unpack_from("<Q", mm, footer + 9)
+    records = _parse(memoryview(mm)[start:footer]) if len(MAGIC) < start < footer else None
+    schemas = {r.id: r for r in records or [] if isinstance(r, Schema)}
+    channels = {r.id: r for r in records or [] if isinstance(r, Channel)}
+    return schemas, channels
+
+
+def _ends_with_magic(mm: mmap.mmap) -> bool:
+    """Whether a mapped file ends with the MCAP footer magic."""
+    return len(mm) >= 2 * len(MAGIC) and mm[-len(MAGIC) :] == MAGIC
 
 
 def repair_episode(path: Path, backup: bool = True) -> RepairReport:
