@@ -16,6 +16,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import select
 import signal
 import struct
 import subprocess
@@ -78,8 +79,10 @@ class RenderedSource(PacedSource):
         return self.render_jpeg(self.start_t + counter / self.fps)
 
 
-_REQUEST = struct.Struct("<d")  # scene time, s
-_REPLY = struct.Struct("<I")  # JPEG length, then the bytes
+# A request: the scene time to render and the oldest scene time still wanted (s); a reply:
+# the JPEG's length, then its bytes (none for a frame older than that: lost meanwhile).
+_REQUEST = struct.Struct("<dd")
+_REPLY = struct.Struct("<I")
 _READY = b"ready\n"
 
 
@@ -166,9 +169,9 @@ class RenderProcessSource(PacedSource):
             return (capture_ns - self.scene_t0_ns) / _NS
         return self.start_t + counter / self.fps
 
-    def _ask(self, t: float) -> None:
+    def _ask(self, t: float, oldest: float) -> None:
         assert self._proc is not None and self._proc.stdin is not None
-        self._proc.stdin.write(_REQUEST.pack(t))
+        self._proc.stdin.write(_REQUEST.pack(t, oldest))
         self._proc.stdin.flush()
         self._asked.append(t)
 
@@ -181,11 +184,12 @@ class RenderProcessSource(PacedSource):
     def _ask_ahead(self, counter: int) -> None:
         """Ask for the frames due after `counter` (`_emit` has advanced the schedule to the
         next one), so that a child that was briefly starved of CPU has frames in hand."""
+        oldest = self._scene_t(counter + 1, self._due_ns())
         for i in range(self.AHEAD):
             due = self._anchor_ns + round((self._k + i) * _NS / self.fps)
             t = self._scene_t(counter + 1 + i, due)
             if t not in self._asked:
-                self._ask(t)
+                self._ask(t, oldest)
 
     def _produce(self, counter: int, capture_ns: int, deliver: bool) -> bytes | None:
         if self._proc is None:
@@ -194,8 +198,8 @@ class RenderProcessSource(PacedSource):
             return b""
         t = self._scene_t(counter, capture_ns)
         try:
-            if t not in self._asked:
-                self._ask(t)
+            if t not in self._asked:  # frames before it were lost: the child skips those
+                self._ask(t, t)
             while True:
                 asked, jpeg = self._asked[0], self._answer()
                 if asked == t:
@@ -213,13 +217,28 @@ def _read_exactly(f: BinaryIO, n: int) -> bytes:
     return data
 
 
-def _serve(source: RenderedSource, requests: BinaryIO, replies: BinaryIO) -> None:
-    """The child's loop: a scene time in, its JPEG out, until stdin closes."""
+def _serve(source: RenderedSource, requests: int, replies: BinaryIO) -> None:
+    """The child's loop: scene times in, their JPEGs out, until stdin closes. Every request
+    waiting is read before each render, so that frames lost meanwhile (the recorder fell
+    behind) are answered at once, empty, instead of rendered for nobody."""
     source.render_jpeg(0.0)  # first-call costs (allocation, tables) before the schedule starts
     replies.write(_READY)
     replies.flush()
-    while len(head := requests.read(_REQUEST.size)) == _REQUEST.size:
-        jpeg = source.render_jpeg(_REQUEST.unpack(head)[0])
+    buf, queue, oldest, ended = b"", deque[float](), float("-inf"), False
+    while queue or not ended:
+        while not ended and (not queue or select.select([requests], [], [], 0)[0]):
+            data = os.read(requests, 65536)
+            ended = not data
+            buf += data
+            while len(buf) >= _REQUEST.size:
+                t, floor = _REQUEST.unpack_from(buf)
+                buf = buf[_REQUEST.size :]
+                queue.append(t)
+                oldest = floor  # the newest word (a reopened schedule may go back)
+        if not queue:
+            break
+        t = queue.popleft()
+        jpeg = source.render_jpeg(t) if t >= oldest else b""
         replies.write(_REPLY.pack(len(jpeg)) + jpeg)
         replies.flush()
 
@@ -237,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
     source = RenderedSource(Scene(SceneConfig(**json.loads(a.scene))), width, height,
                             quality=a.quality)  # fmt: skip
     with contextlib.suppress(BrokenPipeError):  # the recorder went away
-        _serve(source, sys.stdin.buffer, sys.stdout.buffer)
+        _serve(source, sys.stdin.fileno(), sys.stdout.buffer)
 
 
 def write_mjpg_video(
