@@ -17,7 +17,7 @@ import numpy as np
 from uvta.sim.fisheye_render import FisheyeIntrinsics, FisheyeRenderer
 from uvta.sim.mujoco_task import CONTROL_HZ, Layout, TaskSim
 from uvta.sim.mujoco_touch import Touch
-from uvta.sim.scene import CUP_COLOURS, TABLE_COLOURS, finger_points
+from uvta.sim.scene import CUP_COLOURS, TABLE_COLOURS
 from uvta.training.policy import Observation
 
 JPEG_QUALITY = 90
@@ -64,12 +64,11 @@ class _View:
 
     def __init__(self, robot: SimRobot) -> None:
         self._robot = robot
-        self._look = _Look(CUP_COLOURS[0], TABLE_COLOURS[0], np.zeros(3))
 
     def cycle(self, t: float) -> _Look:
-        """Colours and the bowl of the current layout."""
+        """Colours (the robot scene's own) and the bowl of the current layout."""
         bowl = self._robot.sim.layout.bowl_xy
-        return _Look(self._look.cup_bgr, self._look.table_bgr, np.array([*bowl, 0.0]))
+        return _Look(CUP_COLOURS[0], TABLE_COLOURS[0], np.array([*bowl, 0.0]))
 
     def wrist_pose(self, t: float) -> np.ndarray:
         """The measured wrist pose."""
@@ -82,10 +81,6 @@ class _View:
     def cup_pose(self, t: float) -> np.ndarray:
         """The simulated cup's pose."""
         return self._robot.sim.cup_pose()
-
-    def fingertips(self, t: float) -> np.ndarray:
-        """Drawing-model fingertips (wrist frame) of the measured joints."""
-        return finger_points(self.joints(t))[:, -1, :]
 
 
 class SimRobot:
