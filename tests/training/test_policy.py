@@ -205,9 +205,9 @@ def test_closed_loop_with_the_simulated_robot(policy_dir: Path) -> None:
     step = np.linalg.norm(plans[1].wrist_targets[:, :3, 3] - start[:3, 3], axis=1)
     high = np.maximum(-robot_stats.low[:3], robot_stats.high[:3])
     assert step.max() <= np.linalg.norm(high) + 1e-6
-    # The commands the robot logged are the plans' first waypoints.
-    np.testing.assert_allclose(robot.log.steps[9].wrist_command, plans[1].wrist_targets[0])
-    np.testing.assert_allclose(robot.log.steps[9].joint_command, plans[1].joint_targets[0])
+    # The log pairs the state each plan observed with the plan's first waypoint, issued then.
+    np.testing.assert_allclose(robot.log.steps[8].wrist_command, plans[1].wrist_targets[0])
+    np.testing.assert_allclose(robot.log.steps[15].joint_command, plans[1].joint_targets[7])
 
 
 def test_simulated_robot_follows_waypoints() -> None:
