@@ -4,6 +4,7 @@ on a file says what it wants and flags a damaged episode, --url to a dead port f
 
 from __future__ import annotations
 
+import io
 import socket
 import time
 from pathlib import Path
@@ -87,9 +88,7 @@ def test_summary_of_a_file_says_it_lists_a_folder(
     assert "is a file" in line and f"uvta-review {a}" in line
 
 
-def test_summary_flags_an_episode_with_a_damaged_chunk(
-    tmp_path: Path, capfd: pytest.CaptureFixture[str]
-) -> None:
+def test_summary_flags_an_episode_with_a_damaged_chunk(tmp_path: Path) -> None:
     root = tmp_path / "archive"
     good, bad = root / "t" / "20260101" / "good.mcap", root / "t" / "20260101" / "bad.mcap"
     _episode(good)
@@ -101,8 +100,9 @@ def test_summary_flags_an_episode_with_a_damaged_chunk(
     with open(bad, "r+b") as f:  # 64 zeroed bytes inside a chunk in the middle
         f.seek(c.chunk_start_offset + c.chunk_length // 2)
         f.write(bytes(64))
-    assert review.main(["--summary", str(root)]) == 0
-    out = capfd.readouterr().out
+    buf = io.StringIO()
+    assert review.run(review.build_parser().parse_args(["--summary", str(root)]), buf) == 0
+    out = buf.getvalue()
     rows = {line.split()[0]: line for line in out.splitlines() if line.startswith(("good", "bad"))}
     assert "DAMAGED" in rows["bad"] and "DAMAGED" not in rows["good"], out
     assert "uvta-repair" in out
