@@ -153,3 +153,19 @@ def test_retarget_checks_its_inputs_before_starting_workers(
     argv = [a.replace("NOTES", str(notes)) for a in argv]
     assert retarget_archive.main([str(path), *argv]) == 2
     assert said in _one_line(capsys.readouterr().err, "uvta-retarget:")
+
+
+def test_a_truncated_checkpoint_is_one_line_naming_it(tmp_path: Path) -> None:
+    from uvta.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from uvta.training.config import load_config
+    from uvta.training.normalizer import Normalizer
+
+    state = {"w": torch.arange(4096, dtype=torch.float32)}
+    ckpt = save_checkpoint(
+        tmp_path / "epoch_0001", load_config("tiny"), Normalizer({}), {}, state, state, None
+    )
+    weights = ckpt / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])  # cut short
+    with pytest.raises(CheckpointError, match=f"{ckpt}: cannot be read") as e:
+        load_checkpoint(ckpt)
+    assert "\n" not in str(e.value)
