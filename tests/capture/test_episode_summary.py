@@ -115,18 +115,16 @@ class Board(Device):
         super().__init__("fsr")
         self.sink: SampleSink | None = None
 
-    def start(self, sink: SampleSink) -> None:
+    def _open(self, sink: SampleSink) -> list:
         self.sink = sink
         self._note(state="running")
+        return []  # frames arrive through send(), on the test's thread
 
     def send(self, seqs: range, age_ms: int = 0) -> None:
         t0, counts = time.monotonic_ns() - age_ms * MS, np.zeros(20, np.uint16)
         for k in seqs:
             t = t0 + (k - seqs.start) * MS
             self.sink(Sample("fsr", k, t, t, FsrReading(counts)))  # type: ignore[misc]
-
-    def stop(self) -> None:
-        pass
 
 
 def _recorder(board: Board) -> Recorder:
