@@ -14,6 +14,7 @@ RrdRows = Callable[[Path], tuple[Counter, dict[str, tuple[int, int]]]]
 def rrd_rows() -> RrdRows:
     """Temporal rows per entity of an .rrd file and their capture-time range, as Rerun reads it."""
     import rerun as rr
+
     from uvta.capture.rerun_log import TIMELINE
 
     def read(rrd: Path) -> tuple[Counter, dict[str, tuple[int, int]]]:
@@ -29,3 +30,45 @@ def rrd_rows() -> RrdRows:
         return rows, span
 
     return read
+
+
+TinyPolicy = Callable[..., Path]
+
+
+@pytest.fixture(scope="session")
+def train_tiny_policy() -> TinyPolicy:
+    """Trains a tiny policy for three steps on one simulated MuJoCo robot demonstration and
+    saves it; `(root, **RobotSimOptions fields) -> policy folder`."""
+
+    def train(root: Path, **options: object) -> Path:
+        import numpy as np
+        import torch
+
+        from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
+        from uvta.training.cache import EpisodeCache
+        from uvta.training.checkpoint import save_checkpoint
+        from uvta.training.config import load_config
+        from uvta.training.dataset import UVTADataset, fit_normalizer, load_episodes
+        from uvta.training.model import UVTAPolicy
+
+        tiny = load_config("tiny")
+        sim = RobotSimOptions(seed=4, duration_s=2.0, **options)  # type: ignore[arg-type]
+        meta = session_metadata(sim, "liquid_transfer", "ep0", "sim", "2026-12-17T10:00:00")
+        write_robot_episode(root / "archives" / "ep0.mcap", sim, meta)
+        cache = EpisodeCache(root / "cache", image_size=tiny.model.image_size)
+        episodes = load_episodes([root / "archives"], cache, progress=lambda _: None).episodes
+        normalizer = fit_normalizer(episodes)
+        data = UVTADataset(episodes, normalizer)
+        torch.manual_seed(0)
+        model = UVTAPolicy(tiny.model)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        g = np.random.default_rng(0)
+        for _ in range(3):
+            loss = model.loss(data.__getitems__(g.integers(0, len(data), 16).tolist()))["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return save_checkpoint(root / "run" / "policy", tiny, normalizer, {"episodes": []},
+                               model.state_dict())  # fmt: skip
+
+    return train

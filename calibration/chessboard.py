@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
-from uvta.calibration.charuco import Detection, DetectionConfig, edge_width
 
+from uvta.calibration.charuco import Detection, DetectionConfig, edge_width
 from uvta.rig_calibration import CalibrationError
 
 # FAST_CHECK turns an image without a board away in ~30 ms instead of ~0.5 s

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from uvta.calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.devices import exo_command, fsr_command
@@ -27,7 +28,6 @@ from uvta.calibration.intrinsics import (
 )
 from uvta.calibration.pairing import PairingConfig
 from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsics
-
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")

@@ -14,11 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from uvta.calibration.episode_io import Episode
 from uvta.calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
 from uvta.calibration.fsr import GRAVITY, LoadStep, check_fsr
 from uvta.calibration.guide import DeviceSource, EpisodeWindows, Step, parse_windows, run_steps
-
 from uvta.hand import FINGERS, JOINT_NAMES
 from uvta.rig_calibration import CalibrationError
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from uvta.drivers.exo_codec import COUNTS_PER_TURN, N_JOINTS, ExoCalibration, wrap_angle
 
+from uvta.drivers.exo_codec import COUNTS_PER_TURN, N_JOINTS, ExoCalibration, wrap_angle
 from uvta.hand import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 from uvta.rig_calibration import CalibrationError
 

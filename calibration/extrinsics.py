@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-from uvta.calibration import fisheye
 
+from uvta.calibration import fisheye
 from uvta.rig_calibration import CalibrationError
 from uvta.tomlsection import tomllib
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from uvta.drivers.fsr_codec import ADC_MAX
 
+from uvta.drivers.fsr_codec import ADC_MAX
 from uvta.hand import FINGERS
 
 REGIONS = ("distal-radial", "distal-ulnar", "proximal-radial", "proximal-ulnar")

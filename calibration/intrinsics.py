@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from uvta.calibration import bundle, fisheye
 from uvta.calibration.charuco import Detection
 from uvta.calibration.holdout import HeldOut, held_out_error
 from uvta.calibration.lens_search import Search, best_fit, camera_matrix
 from uvta.calibration.robust_fit import Fit
-
 from uvta.rig_calibration import CalibrationError
 
 CELL_NAMES = (

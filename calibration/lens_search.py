@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from uvta.calibration import bundle, fisheye
 from uvta.calibration.robust_fit import (
     Fit,

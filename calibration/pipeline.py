@@ -14,6 +14,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from uvta.archive.topics import CAMERA_IMAGE, tracker_pose_topic
 from uvta.calibration import fisheye
 from uvta.calibration.charuco import BoardDetector, Detection
 from uvta.calibration.episode_io import Episode
@@ -30,8 +32,6 @@ from uvta.calibration.views import (
     read_folder,
     unreadable_summary,
 )
-
-from uvta.archive.topics import CAMERA_IMAGE, tracker_pose_topic
 from uvta.rig_calibration import CalibrationError
 
 

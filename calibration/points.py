@@ -22,8 +22,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from uvta.calibration.charuco import Detection
 
+from uvta.calibration.charuco import Detection
 from uvta.rig_calibration import CalibrationError
 
 SIZE_KEYS = ("image_width", "image_height")

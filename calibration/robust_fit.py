@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from uvta.calibration import bundle, fisheye
 
 HUBER_SIGMAS = 2.5  # corners beyond this many robust sigmas are down-weighted

@@ -14,9 +14,9 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+
 from uvta.calibration.charuco import BoardDetector, Detection, guess_dictionary
 from uvta.calibration.episode_io import Episode
-
 from uvta.rig_calibration import CalibrationError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -19,6 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from uvta.archive.layout import episode_path, find_unfinished
+from uvta.archive.repair import RepairError, repair_episode
 from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
 from uvta.capture.recorder import Recorder
 from uvta.capture.rig import RigFileError, load_rig
@@ -26,9 +29,6 @@ from uvta.capture.setup import RigSession, named, open_named_rig, open_rig
 from uvta.capture.status import StatusLine, print_summary
 from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import DeviceError
-
-from uvta.archive.layout import episode_path, find_unfinished
-from uvta.archive.repair import RepairError, repair_episode
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")

@@ -6,10 +6,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from uvta.archive.schema import DeviceHealth, Diagnostics, KeyValue, set_time
 from uvta.capture.faults import FaultWindow
 from uvta.drivers.base import Device, Health
-
-from uvta.archive.schema import DeviceHealth, Diagnostics, KeyValue, set_time
 
 
 class EpisodeDiagnostics:

@@ -26,6 +26,7 @@ from typing import TextIO
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.rerun_log import (
     LIVE_RATES,
@@ -55,7 +56,6 @@ from uvta.drivers.base import (
     TrackerPose,
     thread_cpu_seconds,
 )
-
 from uvta.rig_calibration import RigCalibration
 
 log = logging.getLogger(__name__)

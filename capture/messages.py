@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
 
 from uvta.archive.schema import (
     CompressedImage,
@@ -33,6 +32,7 @@ from uvta.archive.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
+from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
 
 
 @dataclass(frozen=True)

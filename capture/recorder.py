@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from uvta.archive.schema import PosesInFrame, SharpaJoints
+from uvta.archive.topics import DIAGNOSTICS
+from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 from uvta.capture.clock import CaptureClock, ClockConfig
 from uvta.capture.diagnostics import EpisodeDiagnostics
 from uvta.capture.faults import MERGE_NS, Faults, StreamWatch
@@ -29,10 +32,6 @@ from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, O
 from uvta.capture.retarget import messages as retarget_messages
 from uvta.capture.summary import EpisodeSummary, StreamStats, build_summary, device_drops
 from uvta.drivers.base import Device, ExoReading, Health, Sample, TrackerPose
-
-from uvta.archive.schema import PosesInFrame, SharpaJoints
-from uvta.archive.topics import DIAGNOSTICS
-from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 
 log = logging.getLogger(__name__)
 

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from uvta.drivers.fsr_codec import ADC_MAX
-from uvta.ik import load_exo, load_hand
 
 from uvta.archive.topics import CAMERA, CAMERA_IMAGE, DIAGNOSTICS, EXO, FSR, TF, WRIST
+from uvta.drivers.fsr_codec import ADC_MAX
 from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_NAMES
+from uvta.ik import load_exo, load_hand
 
 APP_ID = "uvta"
 TIMELINE = "capture_time"

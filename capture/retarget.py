@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from uvta.drivers.base import ExoReading, Sample
 
 from uvta.archive.schema import PosesInFrame, SharpaJoints, set_time
+from uvta.drivers.base import ExoReading, Sample
 
 FINGERTIPS = "/hand/fingertips"
 SHARPA_JOINTS = "/hand/sharpa/joints"

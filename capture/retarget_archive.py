@@ -17,6 +17,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import ArchiveError, open_episode
+from uvta.archive.schema import PosesInFrame, SharpaJoints
+from uvta.archive.topics import EXO
+from uvta.archive.writer import EpisodeWriter
 from uvta.capture.retarget import (
     DERIVED_METADATA,
     FINGERTIPS,
@@ -25,12 +30,6 @@ from uvta.capture.retarget import (
     frame_dt,
     messages,
 )
-
-from uvta.archive.layout import find_episodes
-from uvta.archive.reader import ArchiveError, open_episode
-from uvta.archive.schema import PosesInFrame, SharpaJoints
-from uvta.archive.topics import EXO
-from uvta.archive.writer import EpisodeWriter
 from uvta.version import software_version
 
 

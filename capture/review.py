@@ -17,6 +17,10 @@ from pathlib import Path
 from typing import TextIO
 
 import rerun as rr
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import ArchiveError, Episode, open_episode
+from uvta.archive.writer import MAGIC
 from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint
 from uvta.capture.viewer import (
     ViewerError,
@@ -28,10 +32,6 @@ from uvta.capture.viewer import (
     spawn_viewer,
     viewer_reachable,
 )
-
-from uvta.archive.layout import find_episodes
-from uvta.archive.reader import ArchiveError, Episode, open_episode
-from uvta.archive.writer import MAGIC
 
 
 class UsageError(Exception):

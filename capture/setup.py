@@ -16,12 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from uvta.archive.writer import EpisodeFileConfig
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.recorder import Recorder
 from uvta.capture.rig import CameraSection, ExoSection, FsrSection, Rig, TrackersSection
 from uvta.drivers.base import Device, DeviceError
-
-from uvta.archive.writer import EpisodeFileConfig
 from uvta.rig_calibration import RigCalibration
 from uvta.version import software_version
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import rerun as rr
 import rerun.blueprint as rrb
+
 from uvta.capture.rerun_log import APP_ID
 
 

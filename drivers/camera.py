@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
+
 from uvta.drivers.base import (
     CameraFrame,
     Device,

@@ -22,6 +22,7 @@ from typing import Any
 
 import can
 from can.interfaces.slcan import slcanBus
+
 from uvta.drivers.base import Device, DeviceError, Sample, SampleSink, monotonic_ns
 from uvta.drivers.exo_assembly import Assembler, NodeWatch, bus_error_name
 from uvta.drivers.exo_codec import (

@@ -10,6 +10,7 @@ import collections
 from collections.abc import Sequence
 
 import numpy as np
+
 from uvta.drivers.base import ExoReading, Sample, monotonic_ns
 from uvta.drivers.exo_codec import (
     _MASK14,

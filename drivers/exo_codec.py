@@ -17,8 +17,8 @@ from typing import Any
 
 import can
 import numpy as np
-from uvta.drivers.base import DeviceError
 
+from uvta.drivers.base import DeviceError
 from uvta.tomlsection import read_toml
 
 SYNC_ID = 0x080

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import serial
+
 from uvta.drivers.base import (
     CounterUnwrapper,
     Device,

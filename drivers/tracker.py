@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from uvta.drivers.base import (
     Device,
     DeviceError,

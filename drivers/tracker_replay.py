@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from uvta.drivers.base import DeviceError, Sample, SampleSink, monotonic_ns
 from uvta.drivers.tracker import TrackerConfig, TrackerSource
 

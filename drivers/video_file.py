@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+
 from uvta.drivers.base import DeviceError, monotonic_ns
 from uvta.drivers.camera import FrameSource, RawFrame, fourcc_string
 

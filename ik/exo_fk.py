@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from uvta.ik.hand import rotation4, urdf_transform
 
 from uvta.hand import FINGERS, JOINT_NAMES
+from uvta.ik.hand import rotation4, urdf_transform
 from uvta.tomlsection import read_toml
 
 DEFAULT_EXO = Path(__file__).with_name("exo_hand.toml")

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
 from uvta.ik.compiled import (
     BufferedFunction,
     casadi_library_flags,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+
 from uvta.ik.config import SolverSettings
 from uvta.ik.problem import Problem
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
 from uvta.ik.config import RetargetConfig
 from uvta.ik.hand import HandModel
 from uvta.ik.symbolic import fingertip_frames

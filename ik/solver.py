@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 import uvta.ik.gauss_newton as gauss_newton
 from uvta.ik.config import RetargetConfig, load_config
 from uvta.ik.fallback import BackgroundFallback

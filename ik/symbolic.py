@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+
 from uvta.ik.hand import HandModel
 
 

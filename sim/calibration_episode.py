@@ -15,10 +15,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
-from uvta.calibration.charuco import BoardSpec
-from uvta.sim.calibration_views import BoardRenderer, ViewSampler, rigid
-from uvta.sim.fisheye_render import FisheyeIntrinsics
-from uvta.sim.scene import LIGHTHOUSE_T_REFERENCE, WRIST_T_CAMERA, WRIST_T_TRACKER
 
 from uvta.archive.schema import CompressedImage, PoseInFrame, TrackerSample, set_time
 from uvta.archive.topics import (
@@ -29,6 +25,10 @@ from uvta.archive.topics import (
     tracker_raw_topic,
 )
 from uvta.archive.writer import EpisodeWriter
+from uvta.calibration.charuco import BoardSpec
+from uvta.sim.calibration_views import BoardRenderer, ViewSampler, rigid
+from uvta.sim.fisheye_render import FisheyeIntrinsics
+from uvta.sim.scene import LIGHTHOUSE_T_REFERENCE, WRIST_T_CAMERA, WRIST_T_TRACKER
 
 T0_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z
 SERIALS = {"reference": "LHR-5EED0001", "wrist": "LHR-5EED0002"}

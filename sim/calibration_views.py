@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+
 from uvta.calibration import fisheye
 from uvta.calibration.charuco import BoardSpec, Detection
 from uvta.sim.fisheye_render import FisheyeIntrinsics

@@ -28,6 +28,7 @@ from typing import BinaryIO
 
 import cv2
 import numpy as np
+
 from uvta.drivers.video_file import PacedSource
 from uvta.sim.fisheye_render import FisheyeIntrinsics, FisheyeRenderer
 from uvta.sim.scene import Scene, SceneConfig

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from uvta.archive.layout import episode_path
 from uvta.sim.milestones import TASK, Score, score_rollout
 from uvta.sim.mujoco_controller import Q_OPEN, start_pose
 from uvta.sim.mujoco_robot import SimRobot
@@ -28,8 +29,6 @@ from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_log
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.policy import PolicyError, PolicyRunner, RunnerOptions
 from uvta.training.score import success_rate
-
-from uvta.archive.layout import episode_path
 
 #: Evaluation scenes are Layout.sample(EVAL_SEED_BASE + seed * 10_000 + rollout): far from
 #: the demonstration seeds `uvta-capture --robot` uses (seed * 100_003 + episode).

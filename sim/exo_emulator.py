@@ -18,6 +18,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+
 from uvta.drivers.base import Loops
 from uvta.drivers.exo_codec import (
     N_JOINTS,

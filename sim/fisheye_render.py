@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from uvta.sim.scene import CUP_HEIGHT, CUP_RADIUS, WRIST_T_CAMERA, Scene, finger_points
 
 # Colours, BGR. The glove is a saturated green nothing else in the scene uses, so a test (or a

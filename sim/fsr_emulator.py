@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from uvta.drivers.fsr_codec import (
     ADC_MAX,
     OP_PING,

@@ -20,13 +20,13 @@ from dataclasses import dataclass
 from fractions import Fraction
 
 import numpy as np
+
+from uvta.hand import FINGERS
 from uvta.sim.mujoco_model import pad_geom_name
 from uvta.sim.mujoco_robot import RolloutLog
 from uvta.sim.mujoco_task import BOWL_HEIGHT, BOWL_RADIUS, CONTROL_HZ
 from uvta.sim.scene import CUP_HEIGHT
 from uvta.training.score import MILESTONES, rollout_score
-
-from uvta.hand import FINGERS
 
 TASK = "liquid_transfer"
 KEYS = tuple(MILESTONES[TASK])  # contact, draw, transport, dispense

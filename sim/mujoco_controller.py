@@ -18,12 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+from uvta.hand import FINGER_JOINTS, FINGERS
 from uvta.sim.mujoco_model import WRIST_T_PALM
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import BOWL_HEIGHT, CONTROL_HZ, Layout
 from uvta.sim.scene import CUP_HEIGHT
-
-from uvta.hand import FINGER_JOINTS, FINGERS
 
 #: Wrist orientation of the side grasp: fingers along world +x, palm facing world +y,
 #: thumb up (the human scene's grasp).

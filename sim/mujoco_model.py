@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from uvta.ik.hand import HandModel, load_hand
 
 from uvta.hand import FINGERS, JOINT_NAMES
+from uvta.ik.hand import HandModel, load_hand
 
 #: The palm frame in the wrist frame: palm x (palmar) is wrist z, palm y (towards the
 #: thumb) is wrist -y, palm z (along the fingers) is wrist x; the origins coincide, which

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
 from uvta.sim.fisheye_render import FisheyeIntrinsics, FisheyeRenderer
 from uvta.sim.mujoco_task import CONTROL_HZ, Layout, TaskSim
 from uvta.sim.mujoco_touch import Touch

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from uvta.sim.mujoco_model import default_hand, hand_actuators, hand_bodies, pad_geom_name
-from uvta.sim.scene import CUP_HEIGHT, CUP_RADIUS
 
 from uvta.hand import FINGERS, JOINT_NAMES
+from uvta.sim.mujoco_model import default_hand, hand_actuators, hand_bodies, pad_geom_name
+from uvta.sim.scene import CUP_HEIGHT, CUP_RADIUS
 
 CONTROL_HZ = 30  # the policy's rate; one control period = SUBSTEPS physics steps
 SUBSTEPS = 16

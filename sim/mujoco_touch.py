@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
+from uvta.hand import FINGERS
 from uvta.sim.mujoco_model import PAD_RADIUS, tip_site_name
 from uvta.sim.wave_tactile import WaveTactileEmulator
 from uvta.training.vtpm import Vtpm
-
-from uvta.hand import FINGERS
 
 PAD_HALF_WIDTH = PAD_RADIUS  # across the pad, m
 PAD_HALF_LENGTH = 0.012  # along the pad, m

@@ -21,7 +21,6 @@ from typing import Any
 from uvta.capture.rig import CameraSection
 from uvta.capture.setup import RigSession
 from uvta.drivers.base import Device
-
 from uvta.rig_calibration import RigCalibration
 
 

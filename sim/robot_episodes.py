@@ -23,10 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from uvta.sim.mujoco_robot import RolloutLog, SimRobot
-from uvta.sim.mujoco_task import CONTROL_HZ, Layout
-from uvta.sim.scene import WRIST_T_CAMERA
-from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH
 
 from uvta.archive.schema import (
     CompressedImage,
@@ -53,6 +49,10 @@ from uvta.archive.topics import (
 )
 from uvta.archive.writer import EpisodeWriter
 from uvta.hand import FINGERS, JOINT_NAMES
+from uvta.sim.mujoco_robot import RolloutLog, SimRobot
+from uvta.sim.mujoco_task import CONTROL_HZ, Layout
+from uvta.sim.scene import WRIST_T_CAMERA
+from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH
 
 _NS = 1_000_000_000
 

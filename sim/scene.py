@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from uvta.drivers.fsr_codec import ADC_MAX
 
+from uvta.drivers.fsr_codec import ADC_MAX
 from uvta.hand import FINGER_JOINTS, JOINT_LOWER, JOINT_UPPER
 
 CUP_RADIUS = 0.04

@@ -32,6 +32,7 @@ from collections import Counter
 from pathlib import Path
 
 import can
+
 from uvta.drivers.exo_codec import SYNC_ID, ExoCalibration
 from uvta.sim.exo_emulator import EmulatorConfig, EmulatorLog, NodeSet, SyncClock
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
 from uvta.drivers.base import SampleSink, monotonic_ns
 from uvta.drivers.survive_child import ChildLink, ChildTrackerSource
 from uvta.drivers.tracker import ROLES, TrackerConfig, TrackerSource

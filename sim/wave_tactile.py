@@ -15,9 +15,9 @@ Canonical fingertip frame (shared with the glove's FSR layout): u across the pad
 from __future__ import annotations
 
 import numpy as np
-from uvta.training.vtpm import SensorMount, canonical_coordinates
 
 from uvta.hand import FINGERS
+from uvta.training.vtpm import SensorMount, canonical_coordinates
 
 MAP_HEIGHT, MAP_WIDTH = 48, 40  # pixels (rows, columns) of one deformation map
 

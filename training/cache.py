@@ -23,11 +23,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from uvta.archive.reader import ArchiveError
 from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
 from uvta.training.streams import EpisodeRejected, EpisodeStreams, read_streams
 from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
-
-from uvta.archive.reader import ArchiveError
 
 FORMAT_VERSION = 2  # 2: the measured wrist pose is kept (the LeRobot export's state)
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",

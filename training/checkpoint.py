@@ -27,6 +27,7 @@ from typing import Any
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+
 from uvta.training.config import RunConfig, load_config
 from uvta.training.normalizer import Normalizer
 

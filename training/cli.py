@@ -11,6 +11,7 @@ from typing import TextIO
 
 import numpy as np
 import torch
+
 from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.config import ConfigError, load_config

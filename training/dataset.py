@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from uvta.training.cache import CachedEpisode, EpisodeCache
-from uvta.training.normalizer import Normalizer
-from uvta.training.streams import HUMAN, ROBOT, EpisodeRejected
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError
+from uvta.training.cache import CachedEpisode, EpisodeCache
+from uvta.training.normalizer import Normalizer
+from uvta.training.streams import HUMAN, ROBOT, EpisodeRejected
 
 EMBODIMENT_ID = {HUMAN: 0, ROBOT: 1}
 

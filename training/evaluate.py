@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+
 from uvta.training.dataset import UVTADataset
 from uvta.training.frames import WRIST_DIM
 from uvta.training.model import UVTAPolicy

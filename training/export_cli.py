@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from uvta.archive.reader import ArchiveError, open_episode
 from uvta.training.cache import CachedEpisode, EpisodeCache, default_cache_dir
 from uvta.training.dataset import EMBODIMENT_ID, DatasetError, load_episodes
 from uvta.training.frames import FrameConfig
@@ -22,8 +23,6 @@ from uvta.training.lerobot_export import (
 from uvta.training.lerobot_features import VIDEO_KEY, numeric_features, span_frames
 from uvta.training.streams import HUMAN, ROBOT
 from uvta.training.vtpm import VtpmConfig
-
-from uvta.archive.reader import ArchiveError, open_episode
 from uvta.version import software_version
 
 ROBOT_TYPE = "sharpa_wave"  # both embodiments act through the Sharpa Wave hand's joints

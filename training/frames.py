@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
 from uvta.training.rotation import relative_targets
 from uvta.training.streams import HUMAN, EpisodeStreams, Stream
 

@@ -26,6 +26,7 @@ import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from uvta.training.lerobot_stats import Stats, aggregate, feature_stats, image_stats
 
 CODEBASE_VERSION = "v3.0"

@@ -13,13 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from uvta.hand import FINGERS, JOINT_NAMES
 from uvta.training.cache import CachedEpisode
 from uvta.training.dataset import EMBODIMENT_ID
 from uvta.training.frames import ACTION_DIM, JOINT_DIM, TACTILE_DIM, WRIST_DIM
 from uvta.training.rotation import matrix_to_rot6d
 from uvta.training.vtpm import VtpmConfig
-
-from uvta.hand import FINGERS, JOINT_NAMES
 
 VIDEO_KEY = "observation.images.wrist"
 STATE, TACTILE, ACTION = "observation.state", "observation.tactile", "action"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
 from uvta.training.config import ModelConfig
 from uvta.training.diffusion import NoiseSchedule
 from uvta.training.unet1d import ConditionalUnet1D

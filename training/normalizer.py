@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from uvta.training.frames import WRIST_DIM
 
 FIELDS = ("action", "tactile", "proprio")

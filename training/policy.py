@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+
 from uvta.training.cache import square_rgb
 from uvta.training.checkpoint import load_checkpoint
 from uvta.training.config import RunConfig

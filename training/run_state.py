@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
 from uvta.training.checkpoint import (
     CHECKPOINTS,
     POLICY,

@@ -13,8 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from uvta.capture.retarget import SHARPA_JOINTS
-from uvta.training.vtpm import Vtpm
 
 from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.archive.topics import (
@@ -30,7 +28,9 @@ from uvta.archive.topics import (
     WRIST,
     robot_deformation_topic,
 )
+from uvta.capture.retarget import SHARPA_JOINTS
 from uvta.hand import FINGERS
+from uvta.training.vtpm import Vtpm
 
 HUMAN, ROBOT = "human", "robot"
 

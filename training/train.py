@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
+
 from uvta.training.cache import CachedEpisode, EpisodeCache
 from uvta.training.config import RunConfig
 from uvta.training.dataset import (

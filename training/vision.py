@@ -5,6 +5,7 @@ from __future__ import annotations
 import timm
 import torch
 from torch import nn
+
 from uvta.training.config import ModelConfig
 
 # Pixel statistics the encoder standardises with (ImageNet's, timm's default for this ViT);

@@ -8,15 +8,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from uvta.capture.messages import MessageBuilder
-from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
-from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, matrix_pose
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, open_episode
 from uvta.archive.schema import CompressedImage, FsrSample
 from uvta.archive.topics import CAMERA_IMAGE, EXO, FSR, TF
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriter
+from uvta.capture.messages import MessageBuilder
+from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
+from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, matrix_pose
 
 T0 = 1_800_000_000_000_000_000
 SESSION = {"task": "pour", "episode_id": "e1", "start_time": "2027-01-15T08:00:00.000+00:00"}

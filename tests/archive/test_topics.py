@@ -2,10 +2,10 @@
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from uvta.capture.messages import _pose_matrix
-from uvta.drivers.base import TrackerPose
 
 from uvta.archive.topics import matrix_quat
+from uvta.capture.messages import _pose_matrix
+from uvta.drivers.base import TrackerPose
 
 
 def test_quaternion_and_matrix_conversions_match_scipy() -> None:

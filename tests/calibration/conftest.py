@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+
 from uvta.sim.calibration_episode import SimEpisodeConfig, SimEpisodeTruth, sim_episode
 from uvta.sim.calibration_views import SimConfig, SimViews, simulate_views, write_images
 from uvta.sim.scene import WRIST_T_CAMERA

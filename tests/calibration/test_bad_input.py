@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from uvta.calibration.cli import main
 from uvta.sim.calibration_episode import SimEpisodeConfig, sim_episode
 from uvta.sim.fisheye_render import FisheyeIntrinsics

@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER
 
 from uvta.rig_calibration import CalibrationError, RigCalibration, load_document, update_section
+from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER
 
 TRANSFORMS = {"wrist_T_tracker": WRIST_T_TRACKER, "wrist_T_camera": WRIST_T_CAMERA}
 

@@ -4,19 +4,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from uvta.archive.schema import ExoSample, set_time
+from uvta.archive.topics import EXO
+from uvta.archive.writer import EpisodeWriter
 from uvta.calibration.cli import main
 from uvta.calibration.devices import exo_guide
 from uvta.calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
 from uvta.calibration.guide import DeviceSource
 from uvta.drivers.exo import ExoConfig, ExoDriver
 from uvta.drivers.exo_codec import ExoCalibration
-from uvta.sim.exo_emulator import EmulatorConfig, EncoderNodes
-
-from uvta.archive.schema import ExoSample, set_time
-from uvta.archive.topics import EXO
-from uvta.archive.writer import EpisodeWriter
 from uvta.hand import JOINT_NAMES
 from uvta.rig_calibration import CalibrationError, load_document, update_section
+from uvta.sim.exo_emulator import EmulatorConfig, EncoderNodes
 
 POSES = {p.name: p.angles for p in REFERENCE_POSES}
 

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from uvta.calibration.cli import main
 from uvta.calibration.episode_io import PoseTrack
 from uvta.calibration.extrinsics import difference, load_transform, wrist_transforms
 from uvta.calibration.pairing import PairingConfig, interpolate, pair
+from uvta.rig_calibration import CalibrationError, RigCalibration, load_document
 from uvta.sim.calibration_episode import SimEpisodeTruth
 from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, pose_matrix
-
-from uvta.rig_calibration import CalibrationError, RigCalibration, load_document
 
 
 @pytest.fixture(scope="module")
@@ -160,6 +160,7 @@ def test_robot_transform_that_is_not_rigid_is_refused(tmp_path: Path) -> None:
 
 def test_wrist_turned_about_one_axis_only_is_refused() -> None:
     from scipy.spatial.transform import Rotation
+
     from uvta.calibration.extrinsics import HandEyeView, solve_hand_eye
 
     views = []

@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+
 from uvta.calibration import bundle, fisheye
 from uvta.calibration.charuco import BoardSpec
 from uvta.calibration.intrinsics import IntrinsicsConfig, calibrate

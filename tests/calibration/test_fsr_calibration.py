@@ -4,12 +4,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from uvta.calibration.cli import main
-from uvta.calibration.fsr import CHANNEL_NAMES, GRAVITY, LoadStep, check_fsr
 
 from uvta.archive.schema import FsrSample, set_time
 from uvta.archive.topics import FSR
 from uvta.archive.writer import EpisodeWriter
+from uvta.calibration.cli import main
+from uvta.calibration.fsr import CHANNEL_NAMES, GRAVITY, LoadStep, check_fsr
 from uvta.rig_calibration import load_document
 
 LOAD_N = 0.2 * GRAVITY  # a 200 g weight

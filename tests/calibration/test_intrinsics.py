@@ -5,14 +5,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from uvta.calibration.charuco import BoardDetector, BoardSpec
 from uvta.calibration.cli import main
 from uvta.calibration.intrinsics import IntrinsicsConfig, calibrate, coverage_grid
+from uvta.rig_calibration import load_document
 from uvta.sim.calibration_episode import SimEpisodeTruth
 from uvta.sim.calibration_views import BoardRenderer, SimViews, exact_detections, sample_poses
 from uvta.sim.fisheye_render import FisheyeIntrinsics
-
-from uvta.rig_calibration import load_document
 
 LENS = FisheyeIntrinsics.default()
 

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
+
 from uvta.calibration.charuco import DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.cli import main

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from uvta.capture.clock import CaptureClock, ClockConfig, supporting_line
 
 

@@ -13,6 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import DIAGNOSTICS, FSR
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.recorder import Recorder
 from uvta.capture.status import StatusLine, print_summary
@@ -20,9 +23,6 @@ from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import Device, FsrReading, Sample, SampleSink
 from uvta.drivers.fsr import FsrConfig, FsrDriver
 from uvta.sim.fsr_emulator import FsrEmulator, FsrEmulatorConfig
-
-from uvta.archive.reader import open_episode
-from uvta.archive.topics import DIAGNOSTICS, FSR
 
 MS = 1_000_000
 S = 1_000_000_000

@@ -37,14 +37,6 @@ from typing import Any
 import numpy as np
 import pytest
 from test_recording import unwrap, wait_for
-from uvta.capture.faults import FaultWindow
-from uvta.capture.summary import EpisodeSummary
-from uvta.drivers.base import Sample
-from uvta.drivers.camera import jpeg_problem
-from uvta.drivers.tracker_replay import read_pose_file
-from uvta.sim.camera_emulator import write_mjpg_video
-from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED
-from uvta.sim.rig import SimOptions, open_sim
 
 from uvta.archive.reader import open_episode
 from uvta.archive.topics import (
@@ -55,6 +47,14 @@ from uvta.archive.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
+from uvta.capture.faults import FaultWindow
+from uvta.capture.summary import EpisodeSummary
+from uvta.drivers.base import Sample
+from uvta.drivers.camera import jpeg_problem
+from uvta.drivers.tracker_replay import read_pose_file
+from uvta.sim.camera_emulator import write_mjpg_video
+from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED
+from uvta.sim.rig import SimOptions, open_sim
 
 MS, S = 1_000_000, 1_000_000_000
 EPISODE_S = 16.0

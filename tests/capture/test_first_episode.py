@@ -14,13 +14,12 @@ import threading
 import time
 from pathlib import Path
 
+from uvta.archive.reader import open_episode
+from uvta.archive.writer import is_finished
 from uvta.capture.setup import open_named_rig
 from uvta.drivers.base import Sample
 from uvta.sim.camera_emulator import RenderedSource
 from uvta.sim.scene import Scene, SceneConfig
-
-from uvta.archive.reader import open_episode
-from uvta.archive.writer import is_finished
 
 
 def test_the_simulated_camera_renders_in_its_own_process() -> None:

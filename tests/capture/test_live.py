@@ -16,6 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
+
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import DIAGNOSTICS
 from uvta.capture.live import LiveConfig, LiveView, builder_for, open_live
 from uvta.capture.recorder import Recorder
 from uvta.capture.rerun_log import (
@@ -33,9 +36,6 @@ from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, Track
 from uvta.sim.camera_emulator import RenderedSource
 from uvta.sim.rig import simulated_calibration
 from uvta.sim.scene import Scene, matrix_pose
-
-from uvta.archive.reader import open_episode
-from uvta.archive.topics import DIAGNOSTICS
 
 T0 = 1_800_000_000_000_000_000
 SECONDS = 2.0

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 import torch
+
 import uvta.capture.cli as capture_cli
+from uvta.archive.reader import open_episode
 from uvta.calibration import cli as calibration_cli
 from uvta.capture import retarget_archive
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 from uvta.training import cli as training_cli
-
-from uvta.archive.reader import open_episode
 
 
 def _one_line(err: str, prog: str) -> str:

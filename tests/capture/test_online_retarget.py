@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+
 from uvta.capture.retarget import (
     FINGERTIPS,
     SHARPA_JOINTS,
@@ -12,9 +13,8 @@ from uvta.capture.retarget import (
     messages,
 )
 from uvta.drivers.base import ExoReading, Sample
-from uvta.sim.scene import Scene
-
 from uvta.hand import JOINT_LOWER, JOINT_UPPER
+from uvta.sim.scene import Scene
 
 
 @pytest.fixture(scope="module")

@@ -26,21 +26,11 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-import uvta.capture.recorder as recorder_module
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
-from uvta.capture.messages import MessageBuilder
-from uvta.capture.recorder import Recorder
-from uvta.capture.summary import EpisodeSummary
-from uvta.drivers.base import Device, FsrReading, Health, Sample, SampleSink
-from uvta.drivers.camera import jpeg_problem
-from uvta.drivers.exo_codec import ExoCalibration
-from uvta.drivers.tracker_replay import read_pose_file
-from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED, read_log
-from uvta.sim.rig import SimOptions, open_sim
-from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, SceneConfig
 
+import uvta.capture.recorder as recorder_module
 from uvta.archive.layout import find_unfinished
 from uvta.archive.repair import repair_episode
 from uvta.archive.topics import (
@@ -53,7 +43,17 @@ from uvta.archive.topics import (
     tracker_raw_topic,
 )
 from uvta.archive.writer import is_finished
+from uvta.capture.messages import MessageBuilder
+from uvta.capture.recorder import Recorder
+from uvta.capture.summary import EpisodeSummary
+from uvta.drivers.base import Device, FsrReading, Health, Sample, SampleSink
+from uvta.drivers.camera import jpeg_problem
+from uvta.drivers.exo_codec import ExoCalibration
+from uvta.drivers.tracker_replay import read_pose_file
 from uvta.rig_calibration import RigCalibration
+from uvta.sim.fsr_emulator import DELIVERED, UNPLUGGED, read_log
+from uvta.sim.rig import SimOptions, open_sim
+from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, SceneConfig
 
 EPISODE_S = 3.0
 # The board's 100 ppm skew only shows in arrival times once its sample phase has slipped by

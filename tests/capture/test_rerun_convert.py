@@ -6,12 +6,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from uvta.archive.writer import EpisodeWriter
 from uvta.capture.messages import MessageBuilder
 from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
 from uvta.sim.camera_emulator import RenderedSource
 from uvta.sim.scene import WRIST_T_CAMERA, WRIST_T_TRACKER, Scene, matrix_pose
-
-from uvta.archive.writer import EpisodeWriter
 
 
 def _episode(path: Path, seconds: float = 1.0) -> None:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 import rerun as rr
+
+from uvta.archive.reader import open_episode
 from uvta.capture import review
 from uvta.capture.rerun_log import (
     EPISODE_INFO,
@@ -27,8 +29,6 @@ from uvta.capture.rerun_log import (
 )
 from uvta.capture.viewer import rerun_binary
 from uvta.sim.rig import simulated_calibration
-
-from uvta.archive.reader import open_episode
 
 NO_DISPLAY = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 

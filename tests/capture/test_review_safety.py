@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from uvta.capture import review
 
 from uvta.archive.schema import FsrSample
 from uvta.archive.topics import FSR
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriter
+from uvta.capture import review
 
 
 def _episode(path: Path, n: int = 2000) -> bytes:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from uvta.capture.rig import ExoSection, RigFileError, load_rig, parse_rig
 
 EXAMPLE = """\
@@ -131,7 +132,6 @@ def _exo_messages(root: Path) -> tuple[np.ndarray, np.ndarray, dict]:
 def _calibration_file(tmp_path: Path, zero: np.ndarray, direction: np.ndarray) -> Path:
     """A rig calibration as `uvta-calibrate exo` and `extrinsics` write it."""
     from uvta.calibration.exo import ExoResult
-
     from uvta.rig_calibration import update_section
 
     res = ExoResult(zero, direction, np.zeros((2, 22)), ["flat", "fist"], np.ones(22, bool))

@@ -4,6 +4,7 @@ import threading
 import time
 
 import pytest
+
 from uvta.drivers.base import CounterUnwrapper, Device, DeviceError, Sample, thread_cpu_seconds
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from uvta.drivers.base import DeviceError, Sample
 from uvta.drivers.camera import CameraConfig, FisheyeCamera, V4L2Source, jpeg_problem, mode_error
 from uvta.drivers.video_file import VideoFileSource

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+
 from uvta.drivers.base import DeviceError, Sample
 from uvta.drivers.exo import ExoConfig, ExoDriver
 from uvta.drivers.exo_assembly import Assembler
@@ -27,11 +28,10 @@ from uvta.drivers.exo_codec import (
     unpack_counts,
     unpack_pdo,
 )
+from uvta.hand import JOINT_NAMES
 from uvta.sim.exo_emulator import EmulatorConfig, EmulatorLog, EncoderNodes
 from uvta.sim.scene import Scene, SceneConfig
 from uvta.sim.slcan_emulator import SlcanEmulator
-
-from uvta.hand import JOINT_NAMES
 
 RATE = 500.0
 COUNT = 2 * math.pi / 16384

@@ -13,6 +13,7 @@ import pytest
 from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from uvta.drivers.base import DeviceError
 from uvta.drivers.fsr import FsrConfig, FsrDriver
 from uvta.drivers.fsr_codec import (

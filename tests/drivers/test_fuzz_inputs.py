@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from uvta.capture.rig import RigFileError, parse_rig
 from uvta.drivers.base import Sample
 from uvta.drivers.exo import ExoConfig, ExoDriver

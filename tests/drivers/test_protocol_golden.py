@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from uvta.drivers.exo_assembly import Assembler
 from uvta.drivers.exo_codec import (
     ExoCalibration,
@@ -330,6 +331,7 @@ def test_exo_driver_on_a_bus_of_literal_nodes() -> None:
     """The real driver on a virtual bus whose nodes answer with the document's bytes, one of
     them deviating: a 7-byte TPDO, a doubled answer, and a node left pre-operational."""
     import can
+
     from uvta.drivers.exo import ExoConfig, ExoDriver
 
     channel = f"uvta-golden-{os.getpid()}"

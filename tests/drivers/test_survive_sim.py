@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+
 from uvta.drivers.base import DeviceError, Sample
 from uvta.drivers.survive_child import SIM_LIGHTHOUSES, SurviveTrackerSource
 from uvta.drivers.tracker import TrackerConfig
@@ -67,9 +68,8 @@ def test_simulator_without_lighthouses_is_one_line_error(pysurvive_dir: str) -> 
 
 
 def test_an_episode_records_libsurvive_simulator_poses(tmp_path: Path, pysurvive_dir: str) -> None:
-    from uvta.capture.cli import main
-
     from uvta.archive.reader import open_episode
+    from uvta.capture.cli import main
 
     args = json.dumps([*SIM_ARGS, "--log", str(tmp_path / "survive.log")])
     rig = tmp_path / "rig.toml"

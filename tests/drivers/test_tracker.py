@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+
 from uvta.drivers.base import DeviceError, Sample
 from uvta.drivers.survive_child import ChildTrackerSource, SurviveTrackerSource
 from uvta.drivers.tracker import TrackerConfig, open_tracker_source

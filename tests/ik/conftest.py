@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+
 from uvta.ik import SharpaIK
 
 # The vendor description beside the repository (read-only reference for cross-checks).

@@ -4,11 +4,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from uvta.hand import FINGERS
 from uvta.ik.exo_fk import DEFAULT_EXO, ExoModelError, load_exo
 from uvta.ik.hand import load_hand
 from uvta.sim.scene import Scene
-
-from uvta.hand import FINGERS
 
 
 def test_straight_finger_reaches_its_summed_links_along_the_finger() -> None:

@@ -4,10 +4,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from uvta.ik.hand import DEFAULT_URDF, HandModel, HandModelError, load_hand
-from uvta.ik.symbolic import fk_function
 
 from uvta.hand import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
+from uvta.ik.hand import DEFAULT_URDF, HandModel, HandModelError, load_hand
+from uvta.ik.symbolic import fk_function
 
 torch = pytest.importorskip("torch", reason="pytorch-kinematics needs torch")
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.optimize import minimize
+
 from uvta.ik import SharpaIK
 
 CLIP = (

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from uvta.hand import JOINT_NAMES
 from uvta.ik import SharpaIK
 from uvta.ik.compiled import compiler_available
 from uvta.ik.config import RetargetConfigError, load_config
 from uvta.ik.exo_fk import load_exo
 from uvta.ik.gauss_newton import build_step
 from uvta.sim.scene import Scene
-
-from uvta.hand import JOINT_NAMES
 
 
 def tip_errors(ik: SharpaIK, q: np.ndarray, targets: np.ndarray) -> np.ndarray:

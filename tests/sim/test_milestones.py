@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import binomtest
+
 from uvta.sim.evaluate import wilson_interval, write_table
 from uvta.sim.milestones import score_rollout
 from uvta.sim.mujoco_robot import RolloutLog, StepLog

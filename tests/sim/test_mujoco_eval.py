@@ -7,21 +7,15 @@ import json
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
-from uvta.sim.evaluate import main
-from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
-from uvta.training.cache import EpisodeCache
-from uvta.training.checkpoint import save_checkpoint
-from uvta.training.config import load_config
-from uvta.training.dataset import UVTADataset, fit_normalizer, load_episodes
-from uvta.training.model import UVTAPolicy
-from uvta.training.score import main as score_main
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import open_episode
 from uvta.archive.topics import CAMERA_IMAGE, ROBOT_EE_COMMAND, ROBOT_HAND_COMMAND
+from uvta.sim.evaluate import main
+from uvta.training.config import load_config
+from uvta.training.score import main as score_main
 
 TINY = load_config("tiny")
 
@@ -36,27 +30,10 @@ def one_thread() -> Iterator[None]:
 
 
 @pytest.fixture(scope="module")
-def policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def policy(tmp_path_factory: pytest.TempPathFactory, train_tiny_policy) -> Path:
     """A tiny policy trained for a few steps on one MuJoCo robot demonstration."""
-    root = tmp_path_factory.mktemp("eval_policy")
-    options = RobotSimOptions(seed=4, duration_s=2.0, camera_width=320, camera_height=240)
-    meta = session_metadata(options, "liquid_transfer", "ep0", "sim", "2026-12-17T10:00:00")
-    write_robot_episode(root / "archives" / "ep0.mcap", options, meta)
-    cache = EpisodeCache(root / "cache", image_size=TINY.model.image_size)
-    episodes = load_episodes([root / "archives"], cache, progress=lambda _: None).episodes
-    normalizer = fit_normalizer(episodes)
-    data = UVTADataset(episodes, normalizer)
-    torch.manual_seed(0)
-    model = UVTAPolicy(TINY.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    g = np.random.default_rng(0)
-    for _ in range(3):
-        loss = model.loss(data.__getitems__(g.integers(0, len(data), 16).tolist()))["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return save_checkpoint(root / "run" / "policy", TINY, normalizer, {"episodes": []},
-                           model.state_dict())  # fmt: skip
+    return train_tiny_policy(tmp_path_factory.mktemp("eval_policy"), camera_width=320,
+                             camera_height=240)  # fmt: skip
 
 
 def test_eval_writes_n_scored_rollout_episodes(

@@ -8,11 +8,11 @@ import mujoco
 import numpy as np
 import pytorch_kinematics as pk
 import torch
+
+from uvta.hand import FINGERS, JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 from uvta.ik.hand import load_hand
 from uvta.sim.mujoco_model import WRIST_T_PALM, tip_site_name
 from uvta.sim.mujoco_task import TaskSim
-
-from uvta.hand import FINGERS, JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 
 
 def test_joint_order_and_limits_equal_the_hand_vocabulary() -> None:

@@ -7,6 +7,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import pytest
+
 from uvta.sim.milestones import score_rollout
 from uvta.sim.mujoco_controller import Q_OPEN, start_pose
 from uvta.sim.mujoco_robot import SimRobot

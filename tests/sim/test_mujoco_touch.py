@@ -4,13 +4,13 @@ press lands in the VTPM region under it."""
 from __future__ import annotations
 
 import numpy as np
+
+from uvta.hand import FINGERS
 from uvta.sim.mujoco_controller import run_scripted
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import BOWL_AT, CUP_HOME, Layout
 from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH, WaveTactileEmulator
 from uvta.training.vtpm import Vtpm
-
-from uvta.hand import FINGERS
 
 
 def _held_tokens(full: bool) -> np.ndarray:

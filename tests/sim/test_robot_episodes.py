@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from uvta.capture.cli import main
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import open_episode
@@ -18,6 +17,7 @@ from uvta.archive.topics import (
     ROBOT_HAND_STATE,
     robot_deformation_topic,
 )
+from uvta.capture.cli import main
 from uvta.hand import FINGERS
 
 

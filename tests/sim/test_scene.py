@@ -1,7 +1,9 @@
 """The scripted demonstration: deterministic, within limits, and consistent across streams."""
 
 import numpy as np
+
 from uvta.drivers.fsr_codec import ADC_MAX
+from uvta.hand import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 from uvta.sim.scene import (
     LIGHTHOUSE_T_REFERENCE,
     WRIST_T_CAMERA,
@@ -12,8 +14,6 @@ from uvta.sim.scene import (
     matrix_pose,
     pose_matrix,
 )
-
-from uvta.hand import JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 
 TIMES = np.linspace(0.0, 16.0, 641)
 

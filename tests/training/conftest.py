@@ -9,9 +9,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 
 from uvta.archive.layout import find_episodes
+from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 
 
 def write_robot(path: Path, seed: int, duration_s: float = 4.0) -> Path:

@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+
 from uvta.training.diffusion import NoiseSchedule, ddim_timesteps, make_betas
 
 

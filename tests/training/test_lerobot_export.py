@@ -18,17 +18,17 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
+
+from uvta.archive.layout import find_episodes
+from uvta.archive.reader import ArchiveError, open_episode
+from uvta.archive.topics import ROBOT_EE_POSE
+from uvta.hand import JOINT_NAMES
 from uvta.training.cache import EpisodeCache
 from uvta.training.export_cli import main
 from uvta.training.frames import FrameConfig
 from uvta.training.lerobot_export import STAGING, DatasetWriter, LeRobotEpisode
 from uvta.training.lerobot_stats import image_stats
 from uvta.training.streams import EpisodeRejected
-
-from uvta.archive.layout import find_episodes
-from uvta.archive.reader import ArchiveError, open_episode
-from uvta.archive.topics import ROBOT_EE_POSE
-from uvta.hand import JOINT_NAMES
 
 # Recording the simulated human episode takes a while on a busy 2-core machine.
 pytestmark = pytest.mark.timeout(900)

@@ -11,6 +11,7 @@ except ImportError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 import pytest
+
 from uvta.training.config import (
     ConfigError,
     ModelConfig,

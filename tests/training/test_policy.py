@@ -11,19 +11,17 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
+
+from uvta.hand import JOINT_LOWER, JOINT_UPPER
 from uvta.sim.mujoco_controller import Q_OPEN, start_pose
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
-from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
-from uvta.training.cache import EpisodeCache, square_rgb
+from uvta.training.cache import square_rgb
 from uvta.training.checkpoint import save_checkpoint
 from uvta.training.config import RunConfig, load_config
-from uvta.training.dataset import UVTADataset, fit_normalizer, load_episodes
 from uvta.training.model import UVTAPolicy
 from uvta.training.normalizer import Normalizer, Range
 from uvta.training.policy import Observation, PolicyError, PolicyRunner, RunnerOptions, run_rollout
-
-from uvta.hand import JOINT_LOWER, JOINT_UPPER
 
 TINY = load_config("tiny")
 
@@ -138,27 +136,9 @@ def test_tactile_baseline_per_rollout_and_proprio() -> None:
 
 
 @pytest.fixture(scope="module")
-def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def policy_dir(tmp_path_factory: pytest.TempPathFactory, train_tiny_policy) -> Path:
     """A tiny policy trained for a few steps on a simulated robot episode, saved and ready."""
-    root = tmp_path_factory.mktemp("policy")
-    options = RobotSimOptions(seed=4, duration_s=2.0)
-    meta = session_metadata(options, "liquid_transfer", "ep0", "sim", "2025-01-01T00:00:00")
-    write_robot_episode(root / "archives" / "ep0.mcap", options, meta)
-    cache = EpisodeCache(root / "cache", image_size=TINY.model.image_size)
-    episodes = load_episodes([root / "archives"], cache, progress=lambda _: None).episodes
-    normalizer = fit_normalizer(episodes)
-    data = UVTADataset(episodes, normalizer)
-    torch.manual_seed(0)
-    model = UVTAPolicy(TINY.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    g = np.random.default_rng(0)
-    for _ in range(3):
-        loss = model.loss(data.__getitems__(g.integers(0, len(data), 16).tolist()))["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return save_checkpoint(root / "run" / "policy", TINY, normalizer, {"episodes": []},
-                           model.state_dict())  # fmt: skip
+    return train_tiny_policy(tmp_path_factory.mktemp("policy"))
 
 
 def sim_robot(seed: int = 0) -> SimRobot:

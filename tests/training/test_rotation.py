@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
+
 from uvta.training.rotation import (
     anchor_targets,
     matrix_to_rot6d,

@@ -12,6 +12,7 @@ import pytest
 import torch
 from mcap.reader import make_reader
 from mcap.writer import Writer
+
 from uvta.training.cache import EpisodeCache
 from uvta.training.cli import inspect, main
 from uvta.training.dataset import DatasetError, UVTADataset, fit_normalizer, load_episodes

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
-from uvta.training.rotation import anchor_targets
-from uvta.training.streams import EpisodeStreams, Stream, read_streams
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import open_episode
 from uvta.archive.topics import ROBOT_HAND_COMMAND, robot_deformation_topic
+from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
+from uvta.training.rotation import anchor_targets
+from uvta.training.streams import EpisodeStreams, Stream, read_streams
 
 # Recording the simulated human episode and training take minutes on a busy 2-core machine.
 pytestmark = pytest.mark.timeout(900)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from uvta.training.checkpoint import load_checkpoint
 from uvta.training.config import load_config
 from uvta.training.evaluate import heldout_action_error

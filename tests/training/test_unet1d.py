@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+
 from uvta.training.unet1d import ConditionalUnet1D, StepEmbedding
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from torch import nn
+
 from uvta.training.config import ModelConfig, load_config
 from uvta.training.ema import EMA, ema_decay
 from uvta.training.model import UVTAPolicy, hold_last_valid, masked_mse

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from uvta.hand import FINGERS
 from uvta.sim.wave_tactile import MOUNTS, WaveTactileEmulator
 from uvta.training.vtpm import (
     DEFAULT_CONFIG,
@@ -14,8 +16,6 @@ from uvta.training.vtpm import (
     VtpmConfigError,
     canonical_coordinates,
 )
-
-from uvta.hand import FINGERS
 
 
 @pytest.fixture(scope="module")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from uvta.sim.evaluate import EvalOptions, evaluate, scripted_ceiling, wilson_interval
 from uvta.training.config import load_config
 from uvta.training.train import ABLATIONS, TrainOptions, train

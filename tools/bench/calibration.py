@@ -28,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from uvta.calibration.charuco import BoardDetector, BoardSpec, Detection, DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.extrinsics import difference

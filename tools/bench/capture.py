@@ -32,12 +32,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from uvta.capture.clock import ClockConfig
-from uvta.drivers.tracker_replay import read_pose_file
-from uvta.sim.camera_emulator import prerender_loop
-from uvta.sim.fsr_emulator import DELIVERED
-from uvta.sim.rig import SimOptions, open_sim
-from uvta.sim.scene import Scene, SceneConfig
 
 from uvta.archive.reader import open_episode
 from uvta.archive.topics import (
@@ -47,6 +41,12 @@ from uvta.archive.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
+from uvta.capture.clock import ClockConfig
+from uvta.drivers.tracker_replay import read_pose_file
+from uvta.sim.camera_emulator import prerender_loop
+from uvta.sim.fsr_emulator import DELIVERED
+from uvta.sim.rig import SimOptions, open_sim
+from uvta.sim.scene import Scene, SceneConfig
 
 _NS = 1_000_000_000
 _WARMUP_S = ClockConfig().window_s

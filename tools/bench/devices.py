@@ -21,6 +21,7 @@ from pathlib import Path
 import can
 import numpy as np
 import serial
+
 from uvta.drivers.base import Sample, thread_cpu_seconds
 from uvta.drivers.exo import ExoConfig, ExoDriver
 from uvta.drivers.exo_codec import sync_message

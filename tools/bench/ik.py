@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from uvta.ik import SharpaIK
 from uvta.ik.exo_fk import load_exo
 from uvta.ik.hand import DEFAULT_URDF, PREFIX, TIP_LINKS

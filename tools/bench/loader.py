@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
+
+from uvta.archive.layout import find_episodes
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 from uvta.training.cache import EpisodeCache, square_rgb
 from uvta.training.dataset import EMBODIMENT_ID, UVTADataset, collate_batch, fit_normalizer
@@ -32,8 +34,6 @@ from uvta.training.frames import FrameConfig, episode_frames
 from uvta.training.normalizer import Normalizer
 from uvta.training.sampler import BalancedSampler
 from uvta.training.streams import read_streams
-
-from uvta.archive.layout import find_episodes
 
 
 class RawMcapDataset(Dataset):

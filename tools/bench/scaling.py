@@ -21,12 +21,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from uvta.sim.evaluate import EvalOptions, evaluate, wilson_interval
-from uvta.training.config import load_config
-from uvta.training.train import TrainOptions, train
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, open_episode
+from uvta.sim.evaluate import EvalOptions, evaluate, wilson_interval
+from uvta.training.config import load_config
+from uvta.training.train import TrainOptions, train
 
 SHARES = (0.0, 0.25, 0.5, 0.75, 1.0)
 

@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from uvta.archive.reader import open_episode
+from uvta.archive.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic
 from uvta.capture.recorder import Recorder
 from uvta.capture.setup import RigSession
 from uvta.capture.summary import EpisodeSummary
 from uvta.sim.camera_emulator import prerender_loop
 from uvta.sim.rig import SimOptions, open_sim
-
-from uvta.archive.reader import open_episode
-from uvta.archive.topics import CAMERA_IMAGE, EXO, FSR, tracker_pose_topic
 
 FSR_CODES = (  # what became of a frame, as the board's log says
     "fsr frame (delivered)", "fsr frame (corrupted)", "fsr frame (corrupted delimiter)",

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
+
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
 from uvta.training.cache import EpisodeCache
 from uvta.training.config import RunConfig, load_config
