@@ -160,12 +160,42 @@ def _repair_unfinished(root: Path) -> None:
         )
 
 
+_WAKE = "\x00"  # put in `keys` when a signal stops the run: no command, it only wakes a wait
+
+
 @dataclass
 class _Control:
     """What the operator (or a signal) asked for."""
 
     keys: queue.SimpleQueue[str]
     stop: threading.Event
+
+
+def stop_on_signals(stop: threading.Event, keys: queue.SimpleQueue[str]) -> None:
+    """SIGINT and SIGTERM set `stop` and wake whoever waits on `keys`.
+
+    The handler only writes a byte to a pipe; a thread of its own does the rest. A handler
+    runs between any two bytecodes of the main thread, so taking a lock there (Event.set,
+    a queue's put) can deadlock a main thread that holds it. And a `SimpleQueue.get(timeout)`
+    that a signal interrupts near its deadline waits forever (CPython 3.10-3.12 recompute a
+    negative timeout as "no timeout"), so the wait must be woken by an item, not by time.
+    """
+    read_fd, write_fd = os.pipe()
+
+    def watch() -> None:
+        with contextlib.suppress(OSError):
+            os.read(read_fd, 1)
+        stop.set()
+        keys.put(_WAKE)
+
+    threading.Thread(target=watch, name="signals", daemon=True).start()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        with contextlib.suppress(OSError):
+            os.write(write_fd, b"s")
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
 
 
 def _stdin_reader(ctl: _Control) -> None:
@@ -244,12 +274,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     ctl = _Control(queue.SimpleQueue(), threading.Event())
-
-    def on_signal(signum: int, _frame: object) -> None:
-        ctl.stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop_on_signals(ctl.stop, ctl.keys)
     live: LiveView | None = None
     if args.live or args.live_url:
         try:

@@ -215,7 +215,7 @@ class Assembler:
 
 
 class NodeWatch:
-    """Per-node PDO and heartbeat ages: who is silent, in one line each."""
+    """Per-node PDO and heartbeat ages: the silent nodes in one line, other states one each."""
 
     def __init__(
         self,
@@ -250,6 +250,7 @@ class NodeWatch:
     def problems(self, now: int, any_pdo_ns: int | None) -> list[str]:
         """One line per node that is silent or not operational; updates `silent`."""
         out, silent = [], []
+        quiet: list[tuple[int, int, bool]] = []  # (PDO age, heartbeat age, heartbeat late)
         for n in self._nodes:
             pdo_age, hb_age = now - self._pdo[n], now - self._hb[n]
             if self._own_sync:
@@ -260,19 +261,36 @@ class NodeWatch:
             who = self._who[n]
             if pdo_silent or hb_silent:
                 silent.append(n)
-                hb = f"{hb_age / 1e9:.1f} s"
-                hb = f"no heartbeat for {hb}" if hb_silent else f"last heartbeat {hb} ago"
-                out.append(f"{who} silent: no PDO for {pdo_age / 1e9:.2f} s, {hb}")
+                quiet.append((pdo_age, hb_age, hb_silent))
             elif self._nmt.get(n, NMT_OPERATIONAL) != NMT_OPERATIONAL:
                 state = NMT_STATES.get(self._nmt[n], f"0x{self._nmt[n]:02x}")
                 out.append(f"{who} reports NMT state {state}")
-        quiet = now - (any_pdo_ns or self._start)
-        if not self._own_sync and quiet > self._pdo_timeout:
+        if silent:  # said once, naming the nodes
+            out.insert(0, self._silence(silent, quiet))
+        bus_quiet = now - (any_pdo_ns or self._start)
+        if not self._own_sync and bus_quiet > self._pdo_timeout:
             out.insert(
-                0, f"no PDO from any node for {quiet / 1e9:.2f} s (is the adapter sending SYNC?)"
+                0,
+                f"no PDO from any node for {bus_quiet / 1e9:.2f} s (is the adapter sending SYNC?)",
             )
         self.silent = silent
         return out
+
+    def _silence(self, nodes: list[int], quiet: list[tuple[int, int, bool]]) -> str:
+        """One line for all silent nodes: which, how long without a PDO, and heartbeats."""
+        if len(nodes) == 1:
+            who = self._who[nodes[0]]
+        else:
+            who = "nodes " + ", ".join(str(n) for n in nodes)
+        pdo = max(q[0] for q in quiet) / 1e9
+        heard = [n for n in nodes if n in self._nmt]
+        if not heard:
+            hb = "no heartbeat yet"
+        elif any(q[2] for q in quiet):
+            hb = f"no heartbeat for {max(q[1] for q in quiet) / 1e9:.1f} s"
+        else:
+            hb = f"last heartbeat {max(q[1] for q in quiet) / 1e9:.1f} s ago"
+        return f"{who} silent: no PDO for {pdo:.2f} s, {hb}"
 
 
 _ERROR_CLASSES = (

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from uvta.drivers.base import DeviceError, Sample
 from uvta.drivers.exo import ExoConfig, ExoDriver
-from uvta.drivers.exo_assembly import Assembler
+from uvta.drivers.exo_assembly import Assembler, NodeWatch
 from uvta.drivers.exo_codec import (
     N_JOINTS,
     ExoCalibration,
@@ -543,3 +543,19 @@ def test_a_silent_node_still_expires_while_the_others_stream() -> None:
         asm.expire(seq * period + 100_000, idle=False)
     # periods more than 50 ms (25 periods) behind the newest answer are given up
     assert 200 - 26 <= asm.dropped <= 200 - 24
+
+
+def test_silent_nodes_are_named_in_one_line_and_a_missing_heartbeat_is_not_a_last_one():
+    watch = NodeWatch(range(1, 7), pdo_timeout_s=0.05, hb_timeout_s=3.0, own_sync=True)
+    start = watch._start
+    lines = watch.problems(start + 200_000_000, None)  # nobody answered for 0.2 s
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("nodes 1, 2, 3, 4, 5, 6 silent: no PDO for 0.20 s")
+    assert lines[0].endswith("no heartbeat yet") and "last heartbeat" not in lines[0]
+    for n in range(1, 7):
+        watch.pdo(n, start + 250_000_000)
+        watch.heartbeat(n, 0x05, start + 250_000_000)
+    watch.pdo(1, start + 400_000_000)
+    (line,) = watch.problems(start + 400_000_000, start + 400_000_000)
+    assert line.startswith("nodes 2, 3, 4, 5, 6 silent:") and "last heartbeat 0.1 s ago" in line
+    assert watch.silent == [2, 3, 4, 5, 6]
