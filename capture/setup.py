@@ -2,7 +2,7 @@
 
 This is the one place where capture meets concrete drivers; the recorder itself only sees
 `uvta.drivers.base.Device`. The simulated rig (uvta.sim.rig) is opened by name through
-`RIG_BUILDERS` and returns the same `RigSession`.
+`BUILDERS` and returns the same `RigSession`.
 """
 
 from __future__ import annotations
