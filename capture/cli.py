@@ -24,6 +24,7 @@ from uvta.archive.layout import episode_path, find_unfinished
 from uvta.archive.repair import RepairError, repair_episode
 from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
 from uvta.capture.recorder import Recorder
+from uvta.capture.retarget import ExoRetargeter
 from uvta.capture.rig import RigFileError, load_rig
 from uvta.capture.setup import RigSession, named, open_named_rig, open_rig
 from uvta.capture.status import StatusLine, print_summary
@@ -137,12 +138,12 @@ def _load_calibration(args: argparse.Namespace, session: RigSession) -> RigCalib
     return None
 
 
-def _live_retarget() -> Callable[[np.ndarray], np.ndarray]:
+def _live_retarget() -> Callable[[np.ndarray, int], np.ndarray]:
     """Exo angles -> Sharpa joints for the live view's hand (its own solver instance)."""
     from uvta.ik import SharpaIK, load_exo
 
-    exo, ik = load_exo(), SharpaIK()
-    return lambda angles: ik.solve(exo.fingertips(angles))
+    solve = ExoRetargeter(load_exo(), SharpaIK())
+    return lambda angles, capture_ns: solve(angles, capture_ns).q
 
 
 def _repair_unfinished(root: Path) -> None:

@@ -53,9 +53,10 @@ _HEAT_STOPS = np.array(
     [[20, 20, 60], [110, 30, 130], [210, 50, 60], [250, 150, 30], [255, 245, 170]], float
 )
 
-#: Retargeting hook: the 22 exoskeleton angles (rad) -> the 22 Sharpa Wave joint angles (rad),
-#: e.g. the IK solver's per-frame solve. Drawn at SHARPA_HAND and plotted at SHARPA_JOINTS.
-Retarget = Callable[[np.ndarray], np.ndarray]
+#: Retargeting hook: the 22 exoskeleton angles (rad) and their capture time (ns) -> the 22
+#: Sharpa Wave joint angles (rad), e.g. `capture.retarget.ExoRetargeter`. Drawn at SHARPA_HAND
+#: and plotted at SHARPA_JOINTS.
+Retarget = Callable[[np.ndarray, int], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -381,7 +382,7 @@ class RerunLogger:
             tips = rr.Points3D.from_fields(positions=ends, radii=radii, colors=_rgba(p))
             self.rec.log(EXO_TIPS, tips)
             if self.retarget is not None:
-                q = np.asarray(self.retarget(angles), dtype=float)
+                q = np.asarray(self.retarget(angles, t), dtype=float)
                 strips = self._hand_model.chain_points(q)
                 self.rec.log(SHARPA_HAND, rr.LineStrips3D.from_fields(strips=strips))
                 self._series_row(SHARPA_JOINTS, t, q)

@@ -43,11 +43,34 @@ class Retargeted:
     status: Any  # ik.SolveStatus
 
 
+class ExoRetargeter:
+    """One stream of exo samples -> fingertip poses -> Sharpa joints, as every retargeting
+    path does it (online, `uvta-retarget`, the live view, training's fallback): fingertip
+    poses (positions and directions) and the capture time since the last solve as the IK's
+    `dt`, so the temporal term and the rate limit see real time."""
+
+    def __init__(self, exo_model: Any, ik: Any) -> None:
+        self.exo = exo_model
+        self.ik = ik
+        self._last_ns: int | None = None
+
+    def reset(self) -> None:
+        """A new stream: the next sample starts cold, not from a stale posture."""
+        self.ik.reset()
+        self._last_ns = None
+
+    def __call__(self, angles: Any, capture_ns: int, seq: int = 0) -> Retargeted:
+        poses = self.exo.fingertip_poses(np.asarray(angles, dtype=float))
+        q = self.ik.solve(poses, dt=frame_dt(self._last_ns, capture_ns))
+        self._last_ns = capture_ns
+        return Retargeted(capture_ns, seq, poses, q, self.ik.status)
+
+
 class OnlineRetargeter:
     """Latest-sample-only exo FK + IK on its own thread."""
 
     def __init__(self, exo_model: Any, ik: Any, max_rate_hz: float = 100.0) -> None:
-        self._exo = exo_model
+        self._solve = ExoRetargeter(exo_model, ik)
         self._ik = ik
         # The live view and the episode need the hand at a viewing rate, not at 500 Hz;
         # offline retargeting of the raw encoders gives every sample when wanted.
@@ -90,8 +113,7 @@ class OnlineRetargeter:
     def _run(self) -> None:
         t_cpu = time.thread_time()
         next_t = time.monotonic()
-        last_ns: int | None = None
-        self._ik.reset()  # a new stream: the first sample starts cold, not from a stale posture
+        self._solve.reset()
         # A failed frame never waits for ipopt: it runs in a worker process meanwhile.
         self._ik.background_fallback = True
         while True:
@@ -107,10 +129,7 @@ class OnlineRetargeter:
                     return
                 sample, capture_ns = self._latest  # type: ignore[misc]
                 self._latest = None
-            poses = self._exo.fingertip_poses(sample.payload.angles)
-            q = self._ik.solve(poses, dt=frame_dt(last_ns, capture_ns))
-            last_ns = capture_ns
-            self._out.append(Retargeted(capture_ns, sample.seq, poses, q, self._ik.status))
+            self._out.append(self._solve(sample.payload.angles, capture_ns, sample.seq))
             self.solved += 1
             self.cpu_s = time.thread_time() - t_cpu
 

@@ -26,8 +26,7 @@ from uvta.capture.retarget import (
     DERIVED_METADATA,
     FINGERTIPS,
     SHARPA_JOINTS,
-    Retargeted,
-    frame_dt,
+    ExoRetargeter,
     messages,
 )
 from uvta.version import software_version
@@ -55,7 +54,7 @@ def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None 
     tmp.unlink(missing_ok=True)
     w = EpisodeWriter(tmp)
     solved = 0
-    last_ns: int | None = None
+    solve = ExoRetargeter(exo, ik)
     try:
         for name, data in ep.metadata.items():
             w.add_metadata(name, data)
@@ -77,10 +76,7 @@ def retarget_episode(path: Path, exo_model: str | None = None, urdf: str | None 
                 continue  # the old derived values are replaced
             w.write(m.topic, m.message, m.log_time_ns, m.publish_time_ns)
             if m.topic == EXO:
-                poses = exo.fingertip_poses(list(m.message.angles))
-                q = ik.solve(poses, dt=frame_dt(last_ns, m.publish_time_ns))
-                last_ns = m.publish_time_ns
-                r = Retargeted(m.publish_time_ns, m.message.seq, poses, q, ik.status)
+                r = solve(list(m.message.angles), m.publish_time_ns, m.message.seq)
                 for topic, msg in messages(r, ik.joint_names):
                     w.write(topic, msg, m.log_time_ns, m.publish_time_ns)
                 solved += 1

@@ -28,7 +28,7 @@ from uvta.archive.topics import (
     WRIST,
     robot_deformation_topic,
 )
-from uvta.capture.retarget import SHARPA_JOINTS
+from uvta.capture.retarget import SHARPA_JOINTS, ExoRetargeter
 from uvta.hand import FINGERS
 from uvta.training.vtpm import Vtpm
 
@@ -126,7 +126,7 @@ def _retarget(exo_t: list[int], exo_angles: list[np.ndarray], rate_hz: float) ->
     """Sharpa joints from the raw exoskeleton angles (exo FK + IK), at about `rate_hz`."""
     from uvta.ik import SharpaIK, load_exo
 
-    exo, ik = load_exo(), SharpaIK()
+    solve = ExoRetargeter(load_exo(), SharpaIK())
     t = np.asarray(exo_t, np.int64)
     order = np.argsort(t, kind="stable")
     keep, last = [], None
@@ -134,7 +134,7 @@ def _retarget(exo_t: list[int], exo_angles: list[np.ndarray], rate_hz: float) ->
         if last is None or t[i] - last >= 1e9 / rate_hz:
             keep.append(i)
             last = t[i]
-    q = [ik.solve(exo.fingertips(exo_angles[i])) for i in keep]
+    q = [solve(exo_angles[i], int(t[i])).q for i in keep]
     return Stream(t[keep], np.asarray(q))
 
 

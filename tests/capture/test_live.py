@@ -26,11 +26,13 @@ from uvta.capture.rerun_log import (
     HEATMAP,
     IMAGE,
     JOINTS,
+    SHARPA_HAND,
     TAXELS,
     WRIST_ENTITY,
     Rates,
     blueprint,
 )
+from uvta.capture.retarget import ExoRetargeter
 from uvta.capture.viewer import ViewerError, ViewerServer, new_recording, rerun_binary
 from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
 from uvta.sim.camera_emulator import RenderedSource
@@ -172,6 +174,47 @@ def test_live_rrd_has_decimated_entities(tmp_path: Path, samples: list[Sample], 
     assert rr.chunk.RrdReader(rrd).blueprints(), "the layout travels with the recording"
     verify = [rerun_binary(), "rrd", "verify", str(rrd)]
     assert subprocess.run(verify, capture_output=True, timeout=120).returncode == 0
+
+
+def test_the_live_hand_is_retargeted_with_the_capture_times(
+    tmp_path: Path, samples: list[Sample], rrd_rows
+) -> None:
+    from uvta.ik import SharpaIK, load_exo
+
+    ik = SharpaIK()
+    solve_ik, dts = ik.solve, []
+
+    def solve_seen(tips: np.ndarray, q_prev: np.ndarray | None = None, dt: float | None = None):
+        dts.append(dt)
+        assert tips.shape == (5, 4, 4)  # poses: the fingertip directions count too
+        return solve_ik(tips, q_prev, dt)
+
+    ik.solve = solve_seen  # type: ignore[method-assign]
+    solve = ExoRetargeter(load_exo(), ik)
+    seen: list[tuple[int, float | None]] = []
+
+    def hook(angles: np.ndarray, capture_ns: int) -> np.ndarray:
+        q = solve(angles, capture_ns).q
+        seen.append((capture_ns, dts[-1]))
+        return q
+
+    rrd = tmp_path / "live.rrd"
+    rec = new_recording("live-hand", "live hand")
+    rec.save(rrd)
+    live = LiveView(rec, builder_for(simulated_calibration()), retarget=hook)
+    live.start()
+    exo = sorted((s for s in samples if s.stream == "exo"), key=lambda s: s.device_time_ns)
+    for s in exo:
+        live.on_sample(s, s.device_time_ns)
+    live.close()
+    rows, _ = rrd_rows(rrd)
+    assert rows[f"/{SHARPA_HAND}"] == rows[f"/{EXO_HAND}"] == len(seen) > 10
+    times = [t for t, _ in seen]
+    assert times == sorted(times) and set(times) <= {s.device_time_ns for s in exo}
+    # the IK is told the time between drawn samples (the 30 Hz drawing rate), so its
+    # temporal term and rate limit act; the first of the stream has none
+    assert seen[0][1] is None
+    np.testing.assert_allclose([d for _, d in seen[1:]], np.diff(times) / 1e9, rtol=1e-9)
 
 
 def test_full_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:

@@ -151,3 +151,38 @@ def test_a_gap_longer_than_the_threshold_cuts_the_episode() -> None:
     assert len(episode_frames(_synthetic(gap_at_s=2.0), FrameConfig(max_gap_s=0.5)).spans) == 1
     short = episode_frames(_synthetic(gap_at_s=0.3), FrameConfig(max_gap_s=0.1))
     assert len(short.spans) == 1 and any("shorter than one chunk" in n for n in short.notes)
+
+
+def test_a_hole_in_the_online_joints_is_retargeted_from_the_encoders_as_online(
+    human_dir: Path, tmp_path: Path
+) -> None:
+    from uvta.archive.topics import EXO
+    from uvta.archive.writer import EpisodeWriter
+    from uvta.capture.retarget import SHARPA_JOINTS
+
+    src = open_episode(find_episodes(human_dir)[0])
+    t0, _ = src.time_range()
+    hole = (t0 + 2_000_000_000, t0 + 3_000_000_000)  # the online joints lost for 1 s
+    holed = tmp_path / "holed.mcap"
+    w = EpisodeWriter(holed)
+    for name, data in src.metadata.items():
+        w.add_metadata(name, data)
+    online: dict[int, np.ndarray] = {}
+    for m in src.messages():
+        if m.topic == SHARPA_JOINTS:
+            online[m.publish_time_ns] = np.asarray(m.message.positions)
+            if hole[0] <= m.publish_time_ns < hole[1]:
+                continue
+        w.write(m.topic, m.message, m.log_time_ns, m.publish_time_ns)
+    w.close()
+    assert any(m.topic == EXO for m in src.messages([EXO]))
+
+    s = read_streams(holed)
+    assert any("retargeted" in n and EXO in n for n in s.notes), s.notes
+    assert np.all(np.diff(s.joints.times_ns) >= 1e9 / 100 - 1)  # thinned to about 100 Hz
+    # The fallback solves the encoders as the online worker did (poses, real dt): where both
+    # solved the same sample, the postures agree to within what the warm start leaves.
+    both = [k for k, t in enumerate(s.joints.times_ns) if int(t) in online]
+    assert len(both) > 50
+    diff = np.abs(np.stack([s.joints.values[k] - online[int(s.joints.times_ns[k])] for k in both]))
+    assert np.median(diff) < 0.01 and np.percentile(diff, 95) < 0.05, np.percentile(diff, 95)
