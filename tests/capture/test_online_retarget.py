@@ -52,17 +52,23 @@ def test_keeps_the_newest_sample_and_solves_at_a_viewing_rate(ik_and_exo) -> Non
         assert (x.q >= JOINT_LOWER - 1e-6).all() and (x.q <= JOINT_UPPER + 1e-6).all()
 
 
+def _first_results(r: OnlineRetargeter, timeout_s: float = 10.0) -> list:
+    """What the worker has solved once it has solved something; the worker is closed."""
+    deadline = time.monotonic() + timeout_s
+    out: list = []
+    while not out and time.monotonic() < deadline:
+        out = r.drain()
+        time.sleep(0.01)
+    r.close()
+    return out
+
+
 def test_messages_carry_names_positions_and_status(ik_and_exo) -> None:
     ik, exo = ik_and_exo
     r = OnlineRetargeter(exo, ik)
     q = Scene().joints(2.0)
     r.submit(Sample("exo", 7, None, 0, ExoReading(q, np.zeros(22, np.uint16), 1)), 123)
-    deadline = time.monotonic() + 10
-    out = []
-    while not out and time.monotonic() < deadline:
-        out = r.drain()
-        time.sleep(0.01)
-    r.close()
+    out = _first_results(r)
     (tips_topic, tips), (joints_topic, joints) = messages(out[0], ik.joint_names)
     assert (tips_topic, joints_topic) == (FINGERTIPS, SHARPA_JOINTS)
     assert tips.frame_id == "palm" and len(tips.poses) == 5
@@ -76,12 +82,7 @@ def test_fingertip_directions_reach_the_ik_and_the_message(ik_and_exo) -> None:
     r = OnlineRetargeter(exo, ik)
     q = Scene().joints(3.0)
     r.submit(Sample("exo", 8, None, 0, ExoReading(q, np.zeros(22, np.uint16), 1)), 456)
-    deadline = time.monotonic() + 10
-    out = []
-    while not out and time.monotonic() < deadline:
-        out = r.drain()
-        time.sleep(0.01)
-    r.close()
+    out = _first_results(r)
     _, joints = messages(out[0], ik.joint_names)[1]
     assert len(joints.out_of_reach_m) == 5 and min(joints.out_of_reach_m) >= 0.0
     # The reported angles are those between the solution's fingertip z axes (the hand
