@@ -2,7 +2,7 @@
 tests/ on sys.path, where tests/ik would shadow the ik package)."""
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -33,6 +33,18 @@ def rrd_rows() -> RrdRows:
 
 
 TinyPolicy = Callable[..., Path]
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread() -> Iterator[None]:
+    """The tiny model is overhead-bound: one thread is faster and steadier on a shared CPU
+    (`pytestmark = pytest.mark.usefixtures("torch_one_thread")` in a module)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -4,11 +4,9 @@ table that `uvta-score` reads to the same success rate."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import torch
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import open_episode
@@ -20,13 +18,7 @@ from uvta.training.score import main as score_main
 TINY = load_config("tiny")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    """The tiny model is overhead-bound: one thread is faster and steadier on a shared CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

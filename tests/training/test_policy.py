@@ -4,7 +4,6 @@ closed loop of a tiny policy with the simulated robot (MuJoCo)."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +25,7 @@ from uvta.training.policy import Observation, PolicyError, PolicyRunner, RunnerO
 TINY = load_config("tiny")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    """The tiny model is overhead-bound: one thread is faster and steadier on a shared CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def stats(joint_low: float, joint_high: float, move: float) -> dict[str, Range]:
