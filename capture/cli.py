@@ -178,8 +178,9 @@ def stop_on_signals(stop: threading.Event, keys: queue.SimpleQueue[str]) -> None
     The handler only writes a byte to a pipe; a thread of its own does the rest. A handler
     runs between any two bytecodes of the main thread, so taking a lock there (Event.set,
     a queue's put) can deadlock a main thread that holds it. And a `SimpleQueue.get(timeout)`
-    that a signal interrupts near its deadline waits forever (CPython 3.10-3.12 recompute a
-    negative timeout as "no timeout"), so the wait must be woken by an item, not by time.
+    that a signal interrupts near its deadline waits forever (seen on CPython 3.11: the
+    timeout left after the handler is negative, which the lock takes as "none"), so the wait
+    must be woken by an item, not by time.
     """
     read_fd, write_fd = os.pipe()
 

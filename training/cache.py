@@ -29,7 +29,7 @@ from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
 from uvta.training.streams import EpisodeRejected, EpisodeStreams, read_streams
 from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
-FORMAT_VERSION = 2  # 2: the measured wrist pose is kept (the LeRobot export's state)
+FORMAT_VERSION = 3  # 2: the measured wrist kept; 3: joint holes retargeted with poses and dt
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",
           "tactile_mask", "image_offset_ns", "times_ns", "span", "wrist")  # fmt: skip
 _HASH_INDEX = "digests.json"
