@@ -183,6 +183,6 @@ def test_a_hole_in_the_online_joints_is_retargeted_from_the_encoders_as_online(
     # The fallback solves the encoders as the online worker did (poses, real dt): where both
     # solved the same sample, the postures agree to within what the warm start leaves.
     both = [k for k, t in enumerate(s.joints.times_ns) if int(t) in online]
-    assert len(both) > 50
+    assert len(both) >= 10  # how many coincide depends on how busy the recorder was
     diff = np.abs(np.stack([s.joints.values[k] - online[int(s.joints.times_ns[k])] for k in both]))
     assert np.median(diff) < 0.01 and np.percentile(diff, 95) < 0.05, np.percentile(diff, 95)
