@@ -43,17 +43,10 @@ def _exo_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.exo_counts()
         return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
-    from uvta.drivers.exo import ExoConfig, ExoDriver
+    from uvta.capture.setup import exo_driver
 
     s = _rig_section(args.rig, "exo")
-    cfg = ExoConfig(
-        interface=s.interface,
-        channel=s.channel,
-        bitrate=s.bitrate,
-        rate_hz=s.rate_hz,
-        send_sync=s.send_sync,
-    )
-    device = DeviceSource(ExoDriver(cfg), lambda p: np.asarray(p.counts, dtype=np.int64))
+    device = DeviceSource(exo_driver(s, calibrated=False), lambda p: np.asarray(p.counts, np.int64))
     return device, f"live exo {s.interface}:{s.channel}"
 
 
@@ -113,10 +106,10 @@ def _fsr_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.fsr_counts()
         return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
-    from uvta.drivers.fsr import FsrConfig, FsrDriver
+    from uvta.capture.setup import fsr_driver
 
     s = _rig_section(args.rig, "fsr")
-    driver = FsrDriver(FsrConfig(port=s.port, baudrate=s.baudrate, rate_hz=s.rate_hz))
+    driver = fsr_driver(s)
     return DeviceSource(
         driver, lambda p: np.asarray(p.counts, dtype=np.int64)
     ), f"live fsr {s.port}"

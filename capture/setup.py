@@ -157,9 +157,9 @@ def open_rig(rig: Rig) -> RigSession:
     """Build the devices of a rig file."""
     devices: list[Device] = []
     if rig.fsr:
-        devices.append(_fsr(rig.fsr))
+        devices.append(fsr_driver(rig.fsr))
     if rig.exo:
-        devices.append(_exo(rig.exo))
+        devices.append(exo_driver(rig.exo))
     if rig.camera:
         devices.append(_camera(rig.camera))
     if rig.trackers:
@@ -180,17 +180,21 @@ def open_rig(rig: Rig) -> RigSession:
     return RigSession(devices, [], None, _latency(sections), description, rig.text)
 
 
-def _fsr(s: FsrSection) -> Device:
+def fsr_driver(s: FsrSection) -> Device:
+    """The FSR driver a rig file's [fsr] section describes."""
     from uvta.drivers.fsr import FsrConfig, FsrDriver
 
     return FsrDriver(FsrConfig(port=s.port, baudrate=s.baudrate, rate_hz=s.rate_hz))
 
 
-def _exo(s: ExoSection) -> Device:
+def exo_driver(s: ExoSection, calibrated: bool = True) -> Device:
+    """The exo driver a rig file's [exo] section describes; `calibrated=False` ignores its
+    calibration TOML (calibrating reads the raw counts)."""
     from uvta.drivers.exo import ExoConfig, ExoDriver
     from uvta.drivers.exo_codec import ExoCalibration
 
-    cal = ExoCalibration.load(s.calibration) if s.calibration else ExoCalibration()
+    use = s.calibration if calibrated else None
+    cal = ExoCalibration.load(use) if use else ExoCalibration()
     return ExoDriver(
         ExoConfig(
             interface=s.interface,
@@ -199,7 +203,7 @@ def _exo(s: ExoSection) -> Device:
             rate_hz=s.rate_hz,
             send_sync=s.send_sync,
             calibration=cal,
-            calibration_source=f"exo TOML {s.calibration}" if s.calibration else "none",
+            calibration_source=f"exo TOML {use}" if use else "none",
         )
     )
 
