@@ -217,10 +217,12 @@ def _check_answering(session: RigSession, stop: threading.Event, started: float)
             return
         if waited >= _ANSWER_S:
             names = ", ".join(session.where(d.stream) for d in silent)
-            raise UsageError(
-                f"{names}: no data within {waited:.0f} s of starting; check that it is powered, "
-                "connected and set up as the rig file says"
+            what = (
+                "its emulator did not start; see the log above (-v for more)"
+                if session.sim is not None
+                else "check that it is powered, connected and set up as the rig file says"
             )
+            raise UsageError(f"{names}: no data within {waited:.0f} s of starting; {what}")
         stop.wait(0.1)
 
 
@@ -296,8 +298,10 @@ def run(args: argparse.Namespace) -> int:
         if args.warmup > 0:
             print(f"learning device clocks for {args.warmup:.0f} s...", file=sys.stderr)
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
-        if session.sim is None:  # the simulated rig's emulators are ours, not a user's cable
-            _check_answering(session, ctl.stop, started)
+        # every stream is flowing before the first episode starts: an episode begun sooner
+        # would miss a device (the simulated rig's emulators too: on a loaded machine their
+        # child processes can take seconds to send a first sample)
+        _check_answering(session, ctl.stop, started)
         if args.episodes is not None:
             for _ in range(args.episodes):
                 if session.sim is not None:  # start just before a scripted cycle
