@@ -65,11 +65,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--eval-frames", type=int, default=512)
     p.add_argument("--cache", type=Path, help="processed-episode cache")
-    p.add_argument("--report", type=Path, default=Path("ablations.json"))
+    p.add_argument(
+        "--report", type=Path, default=Path("ablations.json"), help="runs as JSON, after each run"
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing --report")
     p.add_argument("--eval", type=int, default=0, help="closed-loop rollouts per policy (0)")
     p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
     p.add_argument("--eval-out", type=Path, help="keep the rollout episodes here")
     args = p.parse_args(argv)
+    if args.report.exists() and not args.force:
+        p.error(f"{args.report} exists; give another --report or --force to replace it")
     width, height = (int(v) for v in args.camera.lower().split("x"))
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -124,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                     row |= {"sr": ev.sr, "ci95": list(ev.ci),
                             "scores": [float(s.score) for s in ev.scores]}  # fmt: skip
                 runs.append(row)
+                # written after every run: an interrupted sweep keeps what it measured
+                args.report.write_text(json.dumps(runs, indent=1))
                 print(
                     f"{v:<24} seed {seed}: action error {row['normalised_mse']:.4f}, wrist "
                     f"{row['wrist_mm']:.1f} mm, joints {row['joints_rad']:.4f} rad "
@@ -166,8 +173,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     if ceiling:
         srs = np.array([c.sr for c in ceiling])
+        sd = srs.std(ddof=1) if len(srs) > 1 else 0.0
         print(f"{'scripted demonstrator':<24}{len(srs):>6}{'':>86}"
-              f"{f'{srs.mean():.1f} +- {srs.std():.1f}':>16}   (ceiling, same scenes)")  # fmt: skip
+              f"{f'{srs.mean():.1f} +- {sd:.1f}':>16}   (ceiling, same scenes)")  # fmt: skip
     return 0
 
 

@@ -1,6 +1,6 @@
 """The scaling study in simulation: success rate against the share of human episodes.
 
-    python -m tools.bench.scaling --archives DIR... [--eval 20] [--seeds 3] [--config tiny]
+    python tools/bench/scaling.py --archives DIR... [--eval 20] [--seeds 3] [--config tiny]
 
 With the robot episodes fixed, the full UVTA policy is trained on 0, 25, 50, 75 and 100% of
 the human episodes found under --archives (the first N by the training split's order,
@@ -50,18 +50,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="liquid_transfer")
     p.add_argument("--config", default="tiny")
     p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--lr", type=float, help="override the config's learning rate")
+    p.add_argument("--batch-size", type=int, help="override the config's batch size")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--holdout", type=int, default=2, help="held-out robot episodes (2)")
     p.add_argument("--eval", type=int, default=20, help="closed-loop rollouts per policy (20)")
     p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
-    p.add_argument("--report", type=Path, default=Path("scaling.json"))
+    p.add_argument("--cache", type=Path, help="processed-episode cache")
+    p.add_argument(
+        "--report", type=Path, default=Path("scaling.json"), help="runs as JSON, after each run"
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing --report")
     args = p.parse_args(argv)
+    if args.report.exists() and not args.force:
+        p.error(f"{args.report} exists; give another --report or --force to replace it")
     width, height = (int(v) for v in args.camera.lower().split("x"))
     available = count_human(args.archives, args.task)
     if available == 0:
         print(f"scaling: no human {args.task} episodes under the archives", file=sys.stderr)
         return 2
     base = load_config(args.config)
+    overrides = {k: v for k, v in (("lr", args.lr), ("batch_size", args.batch_size)) if v}
+    base = dataclasses.replace(base, train=dataclasses.replace(base.train, **overrides))
     runs: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="uvta-scaling-") as tmp:
         for share in SHARES:
@@ -76,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                 result = train(TrainOptions(
                     archives=args.archives, task=args.task, out=out, config=cfg,
                     human_episodes=n_human, holdout=args.holdout, split_seed=0,
+                    cache_dir=args.cache,
                     log_every=10**9, say=lambda _m: None))  # fmt: skip
                 assert result.policy_dir is not None and result.heldout is not None
                 opts = EvalOptions(args.eval, seed, camera_width=width, camera_height=height)
@@ -85,12 +96,13 @@ def main(argv: list[str] | None = None) -> int:
                        "normalised_mse": result.heldout.as_dict()["normalised_mse"],
                        "minutes": (time.monotonic() - t0) / 60}  # fmt: skip
                 runs.append(row)
+                # written after every run: an interrupted study keeps what it measured
+                args.report.write_text(json.dumps(runs, indent=1))
                 print(f"{share:>5.0%} human ({n_human}) seed {seed}: SR {ev.sr:.1f}, action error "
                       f"{row['normalised_mse']:.4f} ({row['minutes']:.1f} min)",
                       file=sys.stderr, flush=True)  # fmt: skip
-    args.report.write_text(json.dumps(runs, indent=1))
-    print(f"\n{args.config} config, {args.epochs} epochs, {available} human episodes available, "
-          f"{args.eval} rollouts per policy")  # fmt: skip
+    print(f"\n{args.config} config, {args.epochs} epochs, lr {base.train.lr:g}, "
+          f"{available} human episodes available, {args.eval} rollouts per policy")  # fmt: skip
     print(f"{'human':>8}{'episodes':>10}{'SR':>16}{'95% CI':>12}{'action error':>18}")
     for share in SHARES:
         rows = [r for r in runs if r["share"] == share]
