@@ -296,7 +296,7 @@ def run(args: argparse.Namespace) -> int:
         started = time.monotonic()
         print(f"rig started: {session.describe()}", file=sys.stderr)
         if args.warmup > 0:
-            print(f"learning device clocks for {args.warmup:.0f} s...", file=sys.stderr)
+            print(f"learning device clocks for {args.warmup:g} s...", file=sys.stderr)
         ctl.stop.wait(args.warmup)  # let the clock estimators see a few bins first
         # every stream is flowing before the first episode starts: an episode begun sooner
         # would miss a device (the simulated rig's emulators too: on a loaded machine their

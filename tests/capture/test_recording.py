@@ -707,24 +707,24 @@ def test_sigkill_leaves_an_unfinished_file_that_repair_recovers(
 def interrupted_runs(
     killed: Killed, tmp_path_factory: pytest.TempPathFactory
 ) -> dict[str, tuple[Run, Path]]:
-    """Two runs (at once, to save time) stopped mid-episode by SIGINT and SIGTERM; each
-    archive held a copy of the killed episode when the run started."""
+    """Two runs stopped mid-episode by SIGINT and SIGTERM; each archive held a copy of the
+    killed episode when the run started. One after the other: two simulated rigs at once
+    overload two cores (their emulators fall behind real time and a 1.5 s episode can miss
+    a whole stream), which is not what these tests are about."""
     runs = {}
     for name in ("SIGINT", "SIGTERM"):
         base = tmp_path_factory.mktemp(name.lower())
         left = base / "archive" / "liquid_transfer" / killed.path.parent.name / "killed.mcap"
         left.parent.mkdir(parents=True)
         shutil.copy(killed.path, left)
-        runs[name] = (launch(base / "archive", base / "tmp"), left)
-    try:
-        for name, (run, _) in runs.items():
+        run = launch(base / "archive", base / "tmp")
+        runs[name] = (run, left)
+        try:
             run.wait()
             time.sleep(1.5)
             run.proc.send_signal(signal.Signals[name])
-        for run, _ in runs.values():
             run.wait_exit()
-    finally:
-        for run, _ in runs.values():
+        finally:
             end_group(run.proc)
     return runs
 
@@ -749,8 +749,8 @@ def test_a_signal_mid_episode_finishes_the_file(interrupted: tuple[Run, Path]) -
     assert stats.message_count == len(ep.order)
     got = fsr_seqs(ep)
     span = f"{got[0]}..{got[-1]}" if len(got) else "none"
-    said = f"summary {summary}; fsr seqs {span}, {len(got)} in the file"
-    assert int(summary["samples.fsr"]) == len(got) > 500, said
+    said = f"summary {summary}; fsr seqs {span}, {len(got)} in the file\n{run.text()}"
+    assert int(summary.get("samples.fsr", 0)) == len(got) > 500, said
     assert int(summary["drops.fsr"]) >= got[-1] - got[0] + 1 - len(got), said
     assert 1.0 < float(summary["duration_s"]) < 30.0, said  # stopped by the signal, not the clock
     stdout = run.proc.stdout.read()  # type: ignore[union-attr]
