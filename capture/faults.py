@@ -109,8 +109,12 @@ class StreamWatch:
         if not gap and 0 < dt < 1e9:
             self.period = dt if self.period is None else 0.98 * self.period + 0.02 * dt
         self.seq, self.capture = seq, max(capture, self.capture)
-        silent = dt > max(SILENCE_NS, 10 * (self.period or 0))
-        return (gap, before) if gap > 0 or silent else None
+        return (gap, before) if gap > 0 or dt > self.silence_ns else None
+
+    @property
+    def silence_ns(self) -> float:
+        """A pause longer than this is a loss of data, not jitter."""
+        return max(SILENCE_NS, 10 * (self.period or 0))
 
 
 class Faults:

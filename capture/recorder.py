@@ -423,13 +423,17 @@ class Recorder:
             log.error("%s", e2)
         ep.faults.reopen(w, now)  # samples arriving from now on are counted into it
 
-    def _lost(self, ep: _Open, stream: str, lost: int, before: int, after: int) -> None:
+    def _device(self, stream: str) -> str:
+        """The device a sample stream comes from ("tracker/wrist" -> "tracker")."""
         device = self._device_of.get(stream)
         if device is None:
             names = {d.stream for d in self.devices}
             device = stream if stream in names else stream.rsplit("/", 1)[0]
             self._device_of[stream] = device
-        t, message = self._problem.get(device, (0, ""))
+        return device
+
+    def _lost(self, ep: _Open, stream: str, lost: int, before: int, after: int) -> None:
+        t, message = self._problem.get(self._device(stream), (0, ""))
         recent = message if after - t < _PROBLEM_RECENT_NS else ""
         if before < ep.start_ns < after and stream not in ep.streams:
             # a gap across the start: only its part inside the episode counts, shared by time
@@ -452,7 +456,7 @@ class Recorder:
             ep.crc[d.stream] = h.crc_errors
             if corrupt > 0:
                 for w in ep.faults.open_windows():
-                    if w.kind == "samples" and self._device_of.get(w.stream) == d.stream:
+                    if w.kind == "samples" and self._device(w.stream) == d.stream:
                         w.corrupt, w.dirty = w.corrupt + corrupt, True
                         break
         for w in ep.faults.open_windows():
@@ -460,6 +464,26 @@ class Recorder:
                 watch = self._watch.get(w.stream)
                 if watch is not None and watch.capture - w.end_ns > MERGE_NS:
                     ep.faults.close(w, w.end_ns)
+        self._watch_silence(ep)
+
+    def _watch_silence(self, ep: _Open) -> None:
+        """A stream that has stopped is a window now, not only when (if) it resumes: one
+        silent to the episode's end would otherwise leave no trace. Measured against the
+        newest capture time written, so a writer that is behind flags nothing."""
+        if not self._watch:
+            return
+        newest = max(w.capture for w in self._watch.values())
+        for stream, watch in self._watch.items():
+            if newest - watch.capture <= watch.silence_ns:
+                continue
+            start = max(watch.capture, ep.start_ns)
+            w = ep.faults.get("samples", stream)
+            if w is not None and start - w.end_ns <= MERGE_NS:
+                w.end_ns, w.dirty = max(w.end_ns, newest), True
+            elif newest > start:
+                t, message = self._problem.get(self._device(stream), (0, ""))
+                recent = message if newest - t < _PROBLEM_RECENT_NS else ""
+                ep.faults.samples(stream, 0, start, newest, recent)
 
     def _write_diagnostics(self, ep: _Open, now_mono: int) -> None:
         msg = ep.diagnostics.message(now_mono, self.epoch_offset_ns, ep.faults.take_dirty())

@@ -162,7 +162,8 @@ class Recorded:
 
 @pytest.fixture(scope="module")
 def sim_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Recorded]:
-    """One simulated session: an episode with the FSR unplugged for 1 s, then a clean one."""
+    """One simulated session: an episode with the FSR unplugged for 1 s, a clean one, and one
+    whose FSR board stops streaming (port still open) 1.5 s before it ends."""
     out = tmp_path_factory.mktemp("sim")
     session = open_sim(SimOptions())
     sim = session.sim
@@ -174,7 +175,7 @@ def sim_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Recorded]
     paths, summaries, unplug = {}, {}, None
     try:
         rec.start()
-        for name in ("faulty", "clean"):
+        for name in ("faulty", "clean", "stalled"):
             paths[name] = out / f"{name}.mcap"
             if name == "clean":  # let the clock estimators learn the devices' clocks
                 board_t0 = sim.fsr.events("ready")[0]["t0_ns"]
@@ -193,6 +194,10 @@ def sim_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Recorded]
                 unplug = (start, replug["end_ns"])
                 assert wait_for(lambda: fsr.health().reconnects == 1, 10.0)
                 time.sleep(1.0)
+            elif name == "stalled":
+                time.sleep(0.5)
+                sim.fsr.stream(False)
+                time.sleep(1.5)
             else:
                 time.sleep(EPISODE_S)
             summaries[name] = rec.stop_episode()
@@ -209,6 +214,7 @@ def sim_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Recorded]
     )  # fmt: skip
     return {
         "clean": Recorded(read_episode(paths["clean"]), summaries["clean"], **common),
+        "stalled": Recorded(read_episode(paths["stalled"]), summaries["stalled"], **common),
         "faulty": Recorded(
             read_episode(paths["faulty"]), summaries["faulty"], **common, unplug=unplug
         ),
@@ -496,6 +502,29 @@ def test_unplugged_fsr_leaves_the_others_recording_and_marks_the_episode(faulty:
     exo = np.array([m.seq for m in ep.messages(EXO)])
     delivered = faulty.exo_delivered
     np.testing.assert_array_equal(exo, delivered[in_window(delivered, exo)])
+
+
+def test_a_stream_silent_to_the_episode_end_is_a_fault_window(
+    sim_session: dict[str, Recorded],
+) -> None:
+    # no later sample shows the gap: the recorder sees the silence itself
+    stalled = sim_session["stalled"]
+    ep, summary = stalled.episode, stalled.summary
+    last = max(p for _, p, _ in ep.topics[FSR])
+    end = max(p for _, p, _ in ep.topics[EXO])
+    assert (end - last) / S > 1.0  # the board stopped ~1.5 s before the end
+    windows = [w for w in summary.faults if w.stream == "fsr" and w.kind == "samples"]
+    assert len(windows) == 1, summary.faults
+    w = windows[0]
+    assert abs(w.start_ns - last) < 1 * MS and w.end_ns >= end - 300 * MS, (w, last, end)
+    assert summary.degraded
+    assert any(p.startswith("fsr: no samples in 1.") for p in summary.problems), summary.problems
+    written = [f for m in ep.messages(DIAGNOSTICS) for f in m.faults if f.stream == "fsr"]
+    assert written and written[-1].open is False  # /diagnostics carries it too, closed
+
+
+def test_streams_that_flow_are_never_called_silent(clean: Recorded) -> None:
+    assert not clean.summary.faults, clean.summary.faults
 
 
 # -- a writer that fell behind ----------------------------------------------------------------
