@@ -91,11 +91,12 @@ class FaultWindow:
 class StreamWatch:
     """Sequence and capture-time continuity of one sample stream."""
 
-    __slots__ = ("capture", "period", "seq")
+    __slots__ = ("arrival", "capture", "period", "seq")
 
     def __init__(self) -> None:
         self.seq: int | None = None
         self.capture = 0  # epoch ns of the newest sample
+        self.arrival = 0  # host arrival of the last sample seen (monotonic ns)
         self.period: float | None = None  # typical capture interval, ns
 
     def update(self, seq: int, capture: int) -> tuple[int, int] | None:

@@ -345,6 +345,7 @@ class Recorder:
         if watch is None:
             watch = self._watch[sample.stream] = StreamWatch()
         loss = watch.update(sample.seq, capture)
+        watch.arrival = sample.host_arrival_ns
         # A gap counts when it reaches into the episode: it ends after its start (the part
         # before is not the episode's), or after a sample already written into it (one the
         # writer's queue held from before the start).
@@ -468,13 +469,12 @@ class Recorder:
 
     def _watch_silence(self, ep: _Open) -> None:
         """A stream that has stopped is a window now, not only when (if) it resumes: one
-        silent to the episode's end would otherwise leave no trace. Measured against the
-        newest capture time written, so a writer that is behind flags nothing."""
-        if not self._watch:
-            return
-        newest = max(w.capture for w in self._watch.values())
+        silent to the episode's end would otherwise leave no trace. Measured in host arrival
+        time against the newest arrival handled, so a writer that is behind flags nothing and
+        no device clock estimate can make another stream look silent."""
+        newest = self._last_arrival + self.epoch_offset_ns
         for stream, watch in self._watch.items():
-            if newest - watch.capture <= watch.silence_ns:
+            if self._last_arrival - watch.arrival <= watch.silence_ns:
                 continue
             start = max(watch.capture, ep.start_ns)
             w = ep.faults.get("samples", stream)
