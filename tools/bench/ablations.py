@@ -28,7 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uvta.sim.evaluate import EvalOptions, evaluate, scripted_ceiling, wilson_interval
+from uvta.sim.evaluate import (
+    EvalOptions,
+    evaluate,
+    scripted_ceiling,
+    wilson_interval,
+    write_table,
+)
 from uvta.training.config import load_config
 from uvta.training.train import ABLATIONS, TrainOptions, train
 
@@ -71,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--force", action="store_true", help="replace an existing --report")
     p.add_argument("--eval", type=int, default=0, help="closed-loop rollouts per policy (0)")
     p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
-    p.add_argument("--eval-out", type=Path, help="keep the rollout episodes here")
+    p.add_argument(
+        "--eval-out",
+        type=Path,
+        help="keep each policy's rollout episodes and rollouts.csv (for uvta-score) here",
+    )
     args = p.parse_args(argv)
     if args.report.exists() and not args.force:
         p.error(f"{args.report} exists; give another --report or --force to replace it")
@@ -126,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                     where = (args.eval_out or Path(tmp)) / f"{v}_{seed}_eval"
                     opts = EvalOptions(args.eval, seed, camera_width=width, camera_height=height)
                     ev = evaluate(result.policy_dir, where, opts, say=lambda _m: None)
+                    write_table(where / "rollouts.csv", ev.scores)  # as uvta-eval: for uvta-score
                     row |= {"sr": ev.sr, "ci95": list(ev.ci),
                             "scores": [float(s.score) for s in ev.scores]}  # fmt: skip
                 runs.append(row)
