@@ -43,6 +43,7 @@ from uvta.archive.topics import (
     tracker_raw_topic,
 )
 from uvta.archive.writer import is_finished
+from uvta.capture.faults import SILENCE_NS
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.recorder import Recorder
 from uvta.capture.summary import EpisodeSummary
@@ -523,8 +524,23 @@ def test_a_stream_silent_to_the_episode_end_is_a_fault_window(
     assert written and written[-1].open is False  # /diagnostics carries it too, closed
 
 
-def test_streams_that_flow_are_never_called_silent(clean: Recorded) -> None:
-    assert not clean.summary.faults, clean.summary.faults
+def test_every_silence_window_holds_a_silence_of_the_file(
+    sim_session: dict[str, Recorded],
+) -> None:
+    # a window with no sample lost is only a silence: the stream's samples in the file must
+    # leave a hole of at least the silence threshold inside it (none made up by a busy writer)
+    topic = {"fsr": FSR, "exo": EXO, "camera/wrist": CAMERA_IMAGE,
+             **{f"tracker/{r}": tracker_pose_topic(r) for r in ("reference", "wrist")}}  # fmt: skip
+    checked = 0
+    for name, rec in sim_session.items():
+        for w in rec.summary.faults:
+            if w.kind != "samples" or w.lost:
+                continue
+            t = np.array([p for _, p, _ in rec.episode.topics.get(topic[w.stream], [])])
+            edges = np.unique(np.r_[w.start_ns, t[(t > w.start_ns) & (t < w.end_ns)], w.end_ns])
+            assert np.diff(edges).max() >= 0.9 * SILENCE_NS, (name, w)
+            checked += 1
+    assert checked >= 1  # the stalled episode's at least
 
 
 # -- a writer that fell behind ----------------------------------------------------------------
