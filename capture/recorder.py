@@ -477,10 +477,7 @@ class Recorder:
             if self._last_arrival - watch.arrival <= watch.silence_ns:
                 continue
             start = max(watch.capture, ep.start_ns)
-            w = ep.faults.get("samples", stream)
-            if w is not None and start - w.end_ns <= MERGE_NS:
-                w.end_ns, w.dirty = max(w.end_ns, newest), True
-            elif newest > start:
+            if newest > start:  # opens the window, or widens the one this silence opened
                 t, message = self._problem.get(self._device(stream), (0, ""))
                 recent = message if newest - t < _PROBLEM_RECENT_NS else ""
                 ep.faults.samples(stream, 0, start, newest, recent)
