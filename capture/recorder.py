@@ -204,6 +204,7 @@ class Recorder:
             self._urgent_skipped = 0
         if not ep.error:
             self._poll_devices(ep, time.monotonic_ns())
+            self._silent_at_end(ep)
         ep.faults.close_all(now)
         if not ep.error:
             with contextlib.suppress(EpisodeWriteError):  # a failing file: reported below
@@ -465,19 +466,20 @@ class Recorder:
                 watch = self._watch.get(w.stream)
                 if watch is not None and watch.capture - w.end_ns > MERGE_NS:
                     ep.faults.close(w, w.end_ns)
-        self._watch_silence(ep)
 
-    def _watch_silence(self, ep: _Open) -> None:
-        """A stream that has stopped is a window now, not only when (if) it resumes: one
-        silent to the episode's end would otherwise leave no trace. Measured in host arrival
-        time against the newest arrival handled, so a writer that is behind flags nothing and
-        no device clock estimate can make another stream look silent."""
+    def _silent_at_end(self, ep: _Open) -> None:
+        """A stream silent when the episode ends is a window to its end: no later sample in
+        the file will show the gap. Only at the end: while recording, a pause in arrivals can
+        be a late burst whose capture times fill it (a tracker child delivering 0.5 s at
+        once), which the gap watch then rightly ignores. Measured in host arrival time against
+        the newest arrival handled, so a writer that is behind flags nothing and no device
+        clock estimate can make another stream look silent."""
         newest = self._last_arrival + self.epoch_offset_ns
         for stream, watch in self._watch.items():
             if self._last_arrival - watch.arrival <= watch.silence_ns:
                 continue
             start = max(watch.capture, ep.start_ns)
-            if newest > start:  # opens the window, or widens the one this silence opened
+            if newest > start:  # a window, or one still open from a gap just before widened
                 t, message = self._problem.get(self._device(stream), (0, ""))
                 recent = message if newest - t < _PROBLEM_RECENT_NS else ""
                 ep.faults.samples(stream, 0, start, newest, recent)

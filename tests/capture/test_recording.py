@@ -543,6 +543,49 @@ def test_every_silence_window_holds_a_silence_of_the_file(
     assert checked >= 1  # the stalled episode's at least
 
 
+class Paced(Device):
+    """A 1 kHz board whose frames reach the sink as they are due, except that from `hold_at`
+    frames on it holds `hold` of them back and hands them over at once (a child process that
+    was descheduled): device times stay contiguous, arrivals pause."""
+
+    def __init__(self, stream: str, n: int, hold_at: int = -1, hold: int = 0) -> None:
+        super().__init__(stream)
+        self.n, self.hold_at, self.hold = n, hold_at, hold
+        self.done = threading.Event()
+
+    def _open(self, sink: SampleSink) -> list:
+        def run() -> None:
+            t0, counts = time.monotonic_ns(), np.zeros(20, np.uint16)
+            for k in range(self.n):
+                due = (
+                    k
+                    if not self.hold_at <= k < self.hold_at + self.hold
+                    else self.hold_at + self.hold
+                )
+                time.sleep(max(0.0, (t0 + due * MS - time.monotonic_ns()) / S))
+                sink(Sample(self.stream, k, k * MS, time.monotonic_ns(), FsrReading(counts)))
+            self.done.set()
+
+        return [(self.stream, run)]
+
+
+def test_a_late_burst_that_fills_its_pause_is_no_fault(tmp_path: Path) -> None:
+    # 0.5 s of a stream arrives at once, every frame there: nothing was lost, so no window
+    steady, late = Paced("fsr", 2500), Paced("tactile", 2500, hold_at=800, hold=500)
+    rec = Recorder([steady, late], MessageBuilder(np.eye(4), np.eye(4)))
+    rec.start_episode(tmp_path / "late.mcap", {"uvta.session": {"task": "late"}})
+    rec.start()
+    try:
+        assert steady.done.wait(30.0) and late.done.wait(30.0)
+        rec.drain()
+        summary = rec.stop_episode()
+    finally:
+        rec.close()
+    assert summary.streams["tactile"].samples == 2500
+    lost = [w for w in summary.faults if w.kind == "samples"]  # (the boards end as "stopped")
+    assert not lost, lost
+
+
 # -- a writer that fell behind ----------------------------------------------------------------
 class Backlog(Device):
     """A board whose last `n` frames (1 kHz, arrived in the past) reach the sink all at once
