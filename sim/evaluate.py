@@ -63,6 +63,9 @@ class EvalOptions:
     camera_height: int = 480
     execute_steps: int = 8
     device: str | None = None
+    #: Layout seeds to roll out in, one rollout each, instead of the evaluation scenes (the
+    #: ladder's overfitting rung replays a demonstration's own scene).
+    scenes: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -100,8 +103,9 @@ def evaluate(
     scores: list[Score] = []
     paths: list[Path] = []
     t0 = time.monotonic()
-    for i in range(options.rollouts):
-        layout = Layout.sample(scene_seed(options.seed, i))
+    seeds = options.scenes or tuple(scene_seed(options.seed, i) for i in range(options.rollouts))
+    for i, layout_seed in enumerate(seeds):
+        layout = Layout.sample(layout_seed)
         robot.reset(layout, start_pose(layout), Q_OPEN)
         runner.reset(seed=options.seed * 10_000 + i)
         for _ in range(updates):
@@ -109,11 +113,11 @@ def evaluate(
             robot.execute(chunk.wrist_targets[:n_exec], chunk.joint_targets[:n_exec])
         score = score_rollout(robot.log)
         scores.append(score)
-        paths.append(_write(robot, out, policy, options, i, score))
+        paths.append(_write(robot, out, policy, options, i, layout_seed, score))
         sr = float(success_rate([s.score for s in scores]))
-        say(f"rollout {i + 1}/{options.rollouts}  cup {'full ' if layout.full else 'empty'}  "
+        say(f"rollout {i + 1}/{len(seeds)}  cup {'full ' if layout.full else 'empty'}  "
             f"{';'.join(score.achieved) or 'none'}  SR so far {sr:.1f}  "
-            f"ETA {_eta(i + 1, options.rollouts, time.monotonic() - t0)}")  # fmt: skip
+            f"ETA {_eta(i + 1, len(seeds), time.monotonic() - t0)}")  # fmt: skip
     sr = float(success_rate([s.score for s in scores]))
     return EvalResult(scores, paths, sr, wilson_interval(sr, len(scores)))
 
@@ -132,13 +136,15 @@ def scripted_ceiling(rollouts: int, seed: int, duration_s: float = 8.0) -> EvalR
 
 
 def _write(
-    robot: SimRobot, out: Path, policy: Path, options: EvalOptions, i: int, score: Score
-) -> Path:
+    robot: SimRobot, out: Path, policy: Path, options: EvalOptions, i: int, layout_seed: int,
+    score: Score,
+) -> Path:  # fmt: skip
     now = dt.datetime.now().astimezone()
     episode_id, path = episode_path(out, TASK, now)
-    sim_options = RobotSimOptions(seed=scene_seed(options.seed, i), duration_s=options.duration_s,
+    sim_options = RobotSimOptions(seed=layout_seed, duration_s=options.duration_s,
                                   camera_width=options.camera_width,
-                                  camera_height=options.camera_height)  # fmt: skip
+                                  camera_height=options.camera_height,
+                                  command_noise=False)  # fmt: skip
     meta = session_metadata(sim_options, TASK, episode_id, "uvta-eval",
                             now.isoformat(timespec="milliseconds"))  # fmt: skip
     meta["uvta.rollout"] = {

@@ -20,9 +20,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from uvta.hand import FINGER_JOINTS, FINGERS
+from uvta.sim.command_noise import CommandNoise, NoiseInjector
 from uvta.sim.mujoco_model import WRIST_T_PALM
 from uvta.sim.mujoco_robot import SimRobot
-from uvta.sim.mujoco_task import BOWL_HEIGHT, CONTROL_HZ, Layout
+from uvta.sim.mujoco_task import BOWL_HEIGHT, CONTROL_HZ, CUP_HOME, Layout
 from uvta.sim.scene import CUP_HEIGHT
 
 #: Wrist orientation of the side grasp: fingers along world +x, palm facing world +y,
@@ -64,10 +65,19 @@ def grasp_pose(cup_xy: np.ndarray) -> np.ndarray:
     return w
 
 
+#: The nominal start: back from and above the grasp of a cup at its home, hand open; far
+#: enough that no start of the jitter (uvta.sim.mujoco_task.START_JITTER) touches a cup
+#: anywhere in its own (CUP_JITTER): the hand is at least 7 cm behind and above the grasp.
+NOMINAL_START = grasp_pose(CUP_HOME)
+NOMINAL_START[:3, 3] += [-0.10, -0.16, 0.10]
+
+
 def start_pose(layout: Layout) -> np.ndarray:
-    """Where every rollout starts: back from and above the grasp, hand open."""
-    w = grasp_pose(layout.cup_xy)
-    w[:3, 3] += [-0.10, -0.10, 0.08]
+    """Where a rollout of `layout` starts: the nominal start moved by the layout's offset and
+    turned by its yaw about world z (independent of where the cup stands)."""
+    w = NOMINAL_START.copy()
+    w[:3, :3] = Rotation.from_rotvec([0.0, 0.0, layout.start_yaw]).as_matrix() @ w[:3, :3]
+    w[:3, 3] += layout.start_offset
     return w
 
 
@@ -186,13 +196,22 @@ class ScriptedController:
 
 
 def run_scripted(
-    robot: SimRobot, layout: Layout, duration_s: float = DURATION_S
+    robot: SimRobot,
+    layout: Layout,
+    duration_s: float = DURATION_S,
+    noise: CommandNoise | None = None,
+    noise_seed: int = 0,
 ) -> ScriptedController:
-    """Reset `robot` to `layout` and play one scripted demonstration of `duration_s`."""
+    """Reset `robot` to `layout` and play one scripted demonstration of `duration_s`; with
+    `noise`, the executed wrist is perturbed (DART) while the demonstrator's command is
+    logged."""
     robot.reset(layout, start_pose(layout), Q_OPEN)
     ctl = ScriptedController(robot)
-    for _ in range(round(duration_s * CONTROL_HZ)):
-        robot.step(*ctl.command())
+    injector = NoiseInjector(noise, noise_seed) if noise is not None else None
+    for k in range(round(duration_s * CONTROL_HZ)):
+        wrist, q = ctl.command()
+        executed = injector.perturb(wrist, k / CONTROL_HZ) if injector is not None else None
+        robot.step(wrist, q, executed)
     return ctl
 
 

@@ -124,16 +124,20 @@ class SimRobot:
         """The latest logged control period."""
         return self.log.steps[-1]
 
-    def step(self, wrist: np.ndarray, joints: np.ndarray) -> None:
+    def step(
+        self, wrist: np.ndarray, joints: np.ndarray, executed: np.ndarray | None = None
+    ) -> None:
         """Command one waypoint, simulate one control period, log it.
 
         A log entry pairs the state measured at its time with the command issued then (the
         one the next period executes); the newest entry holds the last command until the
-        next step, as a robot holds its last command."""
+        next step, as a robot holds its last command. `executed`, when given, is the wrist
+        pose actually sent (a perturbed demonstration: uvta.sim.command_noise) while `wrist`
+        is logged as the command."""
         now = self.log.steps[-1]
         now.wrist_command = np.asarray(wrist, float).copy()
         now.joint_command = np.asarray(joints, float).copy()
-        self.sim.step(wrist, joints)
+        self.sim.step(wrist if executed is None else executed, joints)
         self._record(wrist, joints)
 
     # -- uvta.training.policy.Controller ------------------------------------------------------

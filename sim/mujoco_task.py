@@ -14,7 +14,7 @@ its base centre with z along its axis.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -31,23 +31,36 @@ CUP_EMPTY_KG = 0.08
 WATER_KG = 0.30  # a full cup holds 0.3 l
 CUP_HOME = np.array([0.35, 0.0])
 BOWL_AT = np.array([0.35, 0.25])
-CUP_JITTER = 0.03  # the cup stands anywhere within +-3 cm of its home in x and y
+CUP_JITTER = 0.04  # the cup stands anywhere within +-4 cm of its home in x and y
+#: The wrist starts within these of its nominal start (x, y, z in m; yaw about world z in
+#: rad), drawn independently of the cup: where the cup is relative to the hand differs in
+#: every scene, so only the camera can tell the policy where to reach.
+START_JITTER = np.array([0.05, 0.05, 0.03])
+START_YAW = np.radians(20.0)
 
 
 @dataclass(frozen=True)
 class Layout:
-    """One randomised scene: where the cup stands and whether it holds water."""
+    """One randomised scene: where the cup stands, whether it holds water, where the wrist
+    starts (offset from its nominal start and yaw about world z)."""
 
     cup_xy: np.ndarray
     bowl_xy: np.ndarray
     full: bool
+    start_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    start_yaw: float = 0.0
 
     @classmethod
     def sample(cls, seed: int) -> Layout:
-        """The scene of `seed`: cup within +-3 cm of its home, full or empty at even odds."""
+        """The scene of `seed`: cup within +-4 cm of its home, full or empty at even odds, the
+        wrist within +-5 cm (x, y), +-3 cm (z) and +-20 degrees of yaw of its nominal start."""
         rng = np.random.default_rng([seed, 20])
         cup = CUP_HOME + rng.uniform(-CUP_JITTER, CUP_JITTER, 2)
-        return cls(cup, BOWL_AT.copy(), bool(rng.random() < 0.5))
+        full = bool(rng.random() < 0.5)
+        start = np.random.default_rng([seed, 21])  # its own stream: cups stay where they were
+        offset = start.uniform(-START_JITTER, START_JITTER)
+        yaw = float(start.uniform(-START_YAW, START_YAW))
+        return cls(cup, BOWL_AT.copy(), full, offset, yaw)
 
     @property
     def cup_kg(self) -> float:

@@ -1,7 +1,8 @@
 """Simulated robot episodes: the Wave hand in MuJoCo, written on the robot episode contract.
 
 `uvta-capture --task T --sim --robot` writes demonstrations of the scripted demonstrator
-(uvta.sim.mujoco_controller) in randomised scenes (cup position and fill from the seed);
+(uvta.sim.mujoco_controller) in randomised scenes (cup position, fill and the wrist's start
+from the seed), its executed commands perturbed to show recoveries (uvta.sim.command_noise);
 `uvta-eval` writes its closed-loop rollouts the same way. Every control period (30 Hz)
 gives one wrist image (the fisheye renderer drawing the simulated poses), the five fingertip
 deformation maps of the MuJoCo contacts, the commanded and measured wrist and hand.
@@ -66,6 +67,9 @@ class RobotSimOptions:
     camera_width: int = 640
     camera_height: int = 480
     rate_hz: int = CONTROL_HZ  # camera, touch and control are all logged per control period
+    # Demonstrations only: the executed wrist is pushed off the demonstrator's command in a
+    # few smooth bumps while its command is logged (uvta.sim.command_noise, DART).
+    command_noise: bool = True
     # Delivery latency of each log stream (log time - capture time), ns.
     latency_ns: dict[str, int] = field(
         default_factory=lambda: {"camera": 8_000_000, "tactile": 3_000_000, "control": 500_000}
@@ -164,7 +168,9 @@ def session_metadata(
     layout = Layout.sample(options.seed)
     scene = {"cup_xy": json.dumps(layout.cup_xy.round(6).tolist()),
              "bowl_xy": json.dumps(layout.bowl_xy.round(6).tolist()),
-             "full": str(layout.full).lower()}  # fmt: skip
+             "full": str(layout.full).lower(),
+             "wrist_start_offset": json.dumps(layout.start_offset.round(6).tolist()),
+             "wrist_start_yaw": f"{layout.start_yaw:.6f}"}  # fmt: skip
     return {"uvta.session": session, "uvta.calibration": calibration, "uvta.scene": scene}
 
 
@@ -202,13 +208,15 @@ def write_robot_episode(
     path: Path, options: RobotSimOptions, metadata: dict[str, dict[str, str]]
 ) -> RobotEpisode:
     """Simulate one scripted demonstration in the scene of options.seed and write it."""
+    from uvta.sim.command_noise import CommandNoise
     from uvta.sim.milestones import score_rollout
     from uvta.sim.mujoco_controller import run_scripted
 
     robot = SimRobot(options.camera_width, options.camera_height, render=True,
                      seed=options.seed)  # fmt: skip
     layout = Layout.sample(options.seed)
-    run_scripted(robot, layout, options.duration_s)
+    noise = CommandNoise() if options.command_noise else None
+    run_scripted(robot, layout, options.duration_s, noise, noise_seed=options.seed)
     score = score_rollout(robot.log)
     record = {"milestones": ";".join(score.achieved), "score": str(float(score.score))}
     counts = write_log(path, robot.log, options, {**metadata, "uvta.demonstration": record})

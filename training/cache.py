@@ -29,12 +29,12 @@ from uvta.training.frames import EpisodeFrames, FrameConfig, episode_frames
 from uvta.training.streams import EpisodeRejected, EpisodeStreams, read_streams
 from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
-FORMAT_VERSION = 3  # 2: the measured wrist kept; 3: joint holes retargeted with poses and dt
+# 2: the measured wrist kept; 3: joint holes retargeted with poses and dt; 4: images decoded
+# whole (not at a reduced DCT scale), as deployment decodes them
+FORMAT_VERSION = 4
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",
           "tactile_mask", "image_offset_ns", "times_ns", "span", "wrist")  # fmt: skip
 _HASH_INDEX = "digests.json"
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}  # fmt: skip
 
 
 def default_cache_dir() -> Path:
@@ -88,18 +88,13 @@ def square_rgb(bgr: np.ndarray, size: int) -> np.ndarray:
 
 
 def _image_array(jpegs: list[bytes], size: int) -> np.ndarray:
-    """JPEGs -> (N, 3, size, size) uint8 RGB."""
+    """JPEGs -> (N, 3, size, size) uint8 RGB, decoded whole as the deployed robot decodes its
+    camera (uvta.sim.mujoco_robot), then `square_rgb`: one image path, bit for bit."""
     out = np.empty((len(jpegs), 3, size, size), np.uint8)
-    flags = cv2.IMREAD_COLOR
     for i, data in enumerate(jpegs):
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise ValueError(f"image {i} is not a decodable JPEG")
-        if i == 0:  # decode at a reduced scale when the frame is much larger than needed
-            shrink = max(r for r in (1, 2, 4, 8) if min(img.shape[:2]) // r >= size)
-            flags = _REDUCED[shrink]
-            if shrink > 1:
-                img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         out[i] = square_rgb(img, size)
     return out
 

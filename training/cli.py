@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import math
 import os
 import sys
 from pathlib import Path
@@ -45,9 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config",
         default="full",
-        help="'full' (the paper's), 'tiny' (CPU smoke runs) or a TOML file",
+        help="'full' (the paper's model, for a GPU), 'cpu' (the CPU recipe: a small ResNet, "
+        "about 30 min on 2 cores), 'tiny' (smoke runs) or a TOML file (default: full)",
     )
     p.add_argument("--epochs", type=int, help="override the config's epoch count")
+    p.add_argument(
+        "--steps",
+        type=int,
+        help="train for this many optimiser steps instead of epochs (the config's budget)",
+    )
+    p.add_argument("--lr", type=float, help="override the config's peak learning rate")
     p.add_argument("--batch-size", type=int, help="override the config's batch size")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
@@ -125,6 +132,7 @@ def _check_args(args: argparse.Namespace) -> None:
         ("--holdout", args.holdout, 1),
         ("--human-episodes", args.human_episodes, 0),
         ("--epochs", args.epochs, 1),
+        ("--steps", args.steps, 1),
         ("--batch-size", args.batch_size, 1),
         ("--workers", args.workers, 1),
     ):
@@ -158,19 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_args(args)
         config = load_config(args.config)
-        overrides = {
-            k: v
-            for k, v in (
-                ("epochs", args.epochs),
-                ("batch_size", args.batch_size),
-                ("seed", args.seed),
-            )
-            if v is not None
-        }
-        if overrides:
-            config = dataclasses.replace(
-                config, train=dataclasses.replace(config.train, **overrides)
-            )
+        if args.lr is not None and not (math.isfinite(args.lr) and 0 < args.lr < 1):
+            raise ValueError(f"--lr {args.lr}: must be a learning rate between 0 and 1")
+        # --epochs asks for an epoch count, so it sets aside a config's step budget
+        steps = 0 if args.epochs is not None and args.steps is None else args.steps
+        config = config.with_train(epochs=args.epochs, steps=steps, lr=args.lr,
+                                   batch_size=args.batch_size, seed=args.seed)  # fmt: skip
         if args.inspect:
             cache = EpisodeCache(
                 args.cache, FrameConfig(horizon=config.model.horizon), config.model.image_size

@@ -19,8 +19,9 @@ from typing import Any
 from uvta.tomlsection import read_toml, section
 
 CONFIG_DIR = Path(__file__).with_name("configs")
-PACKAGED = ("full", "tiny")
+PACKAGED = ("full", "cpu", "tiny")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
+VISION_ENCODERS = ("vit", "resnet")
 
 
 class ConfigError(ValueError):
@@ -38,6 +39,12 @@ class ModelConfig:
     vit_embed_dim: int = 384  # paper: the visual token
     vit_depth: int = 12  # ViT-S
     vit_heads: int = 6  # ViT-S
+    # "vit" (the paper's) or "resnet": a small ResNet with GroupNorm and a spatial
+    # soft-argmax, diffusion_policy's image encoder, whose token also has vit_embed_dim values.
+    vision_encoder: str = "vit"
+    resnet_widths: tuple[int, ...] = (32, 64, 128, 256)  # four stages of one basic block
+    resnet_keypoints: int = 32  # dp: spatial soft-argmax keypoints
+    shift_pixels: int = 0  # random shift of up to this many pixels, training only (dp: crop)
     tactile_dim: int = 20  # paper: VTPM token, 5 fingertips x 4 regions
     action_dim: int = 31  # paper: per step, wrist (first wrist_dim) then hand joints
     wrist_dim: int = 9  # paper: 3-D relative translation + 6-D rotation; then 22 joints
@@ -60,9 +67,16 @@ class ModelConfig:
     proprio_dim: int = 22
 
     def __post_init__(self) -> None:
+        vit = self.vision_encoder == "vit"  # the ViT's own constraints bind only the ViT
         checks = [
-            (self.image_size % self.patch_size == 0, "image_size must be a multiple of patch_size"),
-            (self.vit_embed_dim % self.vit_heads == 0, "vit_embed_dim must divide by vit_heads"),
+            (
+                not vit or self.image_size % self.patch_size == 0,
+                "image_size must be a multiple of patch_size",
+            ),
+            (
+                not vit or self.vit_embed_dim % self.vit_heads == 0,
+                "vit_embed_dim must divide by vit_heads",
+            ),
             (0 < self.wrist_dim < self.action_dim, "wrist_dim must be between 0 and action_dim"),
             (len(self.unet_widths) >= 1, "unet_widths needs at least one width"),
             (
@@ -80,6 +94,16 @@ class ModelConfig:
                 "inference_steps must be between 1 and train_diffusion_steps",
             ),
             (
+                self.vision_encoder in VISION_ENCODERS,
+                f"vision_encoder must be one of {VISION_ENCODERS}",
+            ),
+            (
+                all(w >= 16 and w % 16 == 0 for w in self.resnet_widths)
+                and len(self.resnet_widths) == 4,
+                "resnet_widths must be 4 multiples of 16 (GroupNorm of 16 channels a group)",
+            ),
+            (0 <= self.shift_pixels < self.image_size // 2, "shift_pixels must be in 0..S/2"),
+            (
                 self.beta_schedule in BETA_SCHEDULES,
                 f"beta_schedule must be one of {BETA_SCHEDULES}",
             ),
@@ -88,7 +112,8 @@ class ModelConfig:
             if not ok:
                 raise ValueError(message)
         positive = ("image_size", "patch_size", "vit_embed_dim", "vit_depth", "vit_heads",
-                    "tactile_dim", "horizon", "tactile_hidden", "proprio_dim")  # fmt: skip
+                    "tactile_dim", "horizon", "tactile_hidden", "proprio_dim",
+                    "resnet_keypoints")  # fmt: skip
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
@@ -114,6 +139,9 @@ class TrainConfig:
 
     batch_size: int = 250  # paper
     epochs: int = 300  # paper
+    # A budget in optimiser steps instead of epochs (0: train `epochs`): the run stops after
+    # this many steps, its last epoch cut short, and the schedule spans exactly these steps.
+    steps: int = 0
     lr: float = 1e-4  # dp
     # AdamW as in diffusion_policy's image U-Net recipe: betas (0.95, 0.999), eps 1e-8 and
     # weight_decay 1e-6; cosine learning-rate decay after a 500-step linear warm-up.
@@ -143,6 +171,8 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
+        if self.steps < 0:
+            raise ValueError("steps must be 0 (train by epochs) or positive")
         if self.lr <= 0 or self.num_workers < 0:
             raise ValueError("lr must be positive and num_workers not negative")
 
@@ -159,6 +189,11 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     source: str = "defaults"  # where it was read from, for messages and checkpoints
 
+    def with_train(self, **overrides: Any) -> RunConfig:
+        """This config with the given [train] values replaced (None leaves a value as is)."""
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return dataclasses.replace(self, train=dataclasses.replace(self.train, **given))
+
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain tables (lists for tuples) for TOML, JSON or checkpoint metadata."""
         return {name: _table(getattr(self, name)) for name in ("model", "train")}
@@ -174,7 +209,7 @@ class RunConfig:
 
 
 def load_config(name_or_path: str | Path) -> RunConfig:
-    """Read a packaged config ("full", "tiny") or a user's TOML file."""
+    """Read a packaged config ("full", "cpu", "tiny") or a user's TOML file."""
     text = str(name_or_path)
     path = CONFIG_DIR / f"{text}.toml" if text in PACKAGED else Path(text)
     if not path.exists():

@@ -236,6 +236,7 @@ class _Run:
     noise_gen: torch.Generator
     state: RunState
     total_steps: int
+    epochs: int  # the epochs that cover total_steps
     epoch: int = 0
     step: int = 0
 
@@ -260,17 +261,18 @@ def train(options: TrainOptions) -> TrainResult:
     policy_dir: Path | None = None
     history: list[dict[str, Any]] = []
     clock = (time.monotonic(), run.step)
-    for epoch in range(run.epoch, config.train.epochs):
+    epochs = run.epochs
+    for epoch in range(run.epoch, epochs):
         last = _train_epoch(run, epoch, options, say, clock)
         done = epoch + 1
-        if done % config.train.checkpoint_every == 0 or done == config.train.epochs:
+        if done % config.train.checkpoint_every == 0 or done == epochs:
             if rank == 0:
                 heldout, policy_dir = _checkpoint(run, options, done, last, history, say)
             if world > 1:
                 dist.barrier()
     if world > 1:
         dist.destroy_process_group()
-    return TrainResult(config.train.epochs, run.step, last, heldout, policy_dir, history)
+    return TrainResult(epochs, run.step, last, heldout, policy_dir, history)
 
 
 def _pick_device(options: TrainOptions, local_rank: int) -> torch.device:
@@ -305,7 +307,8 @@ def _build(config: RunConfig, data: _Data, device: torch.device, rank: int, worl
         persistent_workers=workers > 0,
         pin_memory=device.type == "cuda",
     )
-    total_steps = tc.epochs * len(loader)
+    total_steps = tc.steps or tc.epochs * len(loader)
+    epochs = math.ceil(total_steps / len(loader))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, _lr_lambda(min(tc.lr_warmup_steps, max(1, total_steps // 10)), total_steps)
     )
@@ -317,7 +320,7 @@ def _build(config: RunConfig, data: _Data, device: torch.device, rank: int, worl
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
     return _Run(config, device, rank, world, data, model, net, ema, optimizer, scheduler,
-                sampler, loader, noise_gen, state, total_steps)  # fmt: skip
+                sampler, loader, noise_gen, state, total_steps, epochs)  # fmt: skip
 
 
 def _write_dataset(out: Path, data: _Data) -> None:
@@ -341,6 +344,8 @@ def _train_epoch(
     run.model.train()
     last: dict[str, float] = {}
     for batch in run.loader:
+        if run.step >= run.total_steps:  # a step budget ends inside its last epoch
+            break
         batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
         with autocast:
             parts = run.net(batch, generator=run.noise_gen)
@@ -364,7 +369,7 @@ def _progress(
     rate = (run.step - steps_at_start) * tc.batch_size / (time.monotonic() - t_start)
     eta = (run.total_steps - run.step) * tc.batch_size / max(rate, 1e-9)
     say(
-        f"epoch {epoch + 1}/{tc.epochs} step {run.step}/{run.total_steps} "
+        f"epoch {epoch + 1}/{run.epochs} step {run.step}/{run.total_steps} "
         f"loss {last['loss']:.4f} (wrist {last['wrist']:.4f} hand {last['hand']:.4f}"
         f" tactile {last['tactile']:.4f}) {rate:.0f} samples/s "
         f"ETA {_duration(eta)}"
