@@ -9,11 +9,12 @@ model is needed and the fisheye lens does not get in the way.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 
+from uvta.calibration.sharpness import Sharpness, SharpnessLimits, measure, why_blurred
 from uvta.rig_calibration import CalibrationError
 
 #: Dictionaries tried when the named one finds no marker, to tell the user which it is.
@@ -104,7 +105,7 @@ class Detection:
     image_points: np.ndarray  # (N, 2) px
     object_points: np.ndarray  # (N, 3) m, board frame
     markers: int  # ArUco markers found
-    edge_width_px: float = float("nan")  # median blur measure at the corners
+    sharpness: Sharpness = field(default_factory=Sharpness.unmeasured)  # blur measure
     reason: str = ""  # empty when usable
 
     @property
@@ -119,7 +120,8 @@ class DetectionConfig:
 
     min_corner_fraction: float = 0.4  # fewer corners than this share of the board: partial
     min_corners: int = 8  # and never fewer than this
-    max_edge_width_px: float = 2.5  # wider edges than this: blurred (motion or focus)
+    # blurred (motion or focus): edges wide for the squares, or for the set (see sharpness)
+    sharpness: SharpnessLimits = field(default_factory=SharpnessLimits)
 
 
 class BoardDetector:
@@ -157,7 +159,7 @@ class BoardDetector:
             np.asarray(obj, dtype=np.float64).reshape(-1, 3),
             markers,
         )
-        det.edge_width_px = edge_width(grey, det.ids, det.image_points, self.spec.squares_x)
+        det.sharpness = measure(grey, det.ids, det.image_points, self.spec.squares_x - 1)
         det.reason = self._judge(det)
         return det
 
@@ -166,62 +168,7 @@ class BoardDetector:
         need = max(cfg.min_corners, int(np.ceil(cfg.min_corner_fraction * self.spec.n_corners)))
         if len(det.ids) < need:
             return f"partial: {len(det.ids)} of {self.spec.n_corners} corners (need {need})"
-        if not det.edge_width_px <= cfg.max_edge_width_px:
-            return f"blurred: edges {det.edge_width_px:.1f} px wide (max {cfg.max_edge_width_px})"
-        return ""
-
-
-def edge_width(grey: np.ndarray, ids: np.ndarray, points: np.ndarray, squares_x: int) -> float:
-    """Blur measure of a view (px): the worse of the median edge widths across and along rows.
-
-    Each chessboard edge between two neighbouring corners separates a black square from a
-    white one; the intensity profile across its middle rises over about 2 px when sharp (a
-    Gaussian blur of sigma 1.2 px reads about 3 px, a 4 px motion blur about 3.5). Rows and
-    columns are measured apart, so a motion blur in any direction shows in one of them.
-    """
-    row_len = squares_x - 1
-    grey = grey.astype(np.float32)  # once: remap of float samples keeps sub-level slopes
-    where = {int(i): k for k, i in enumerate(ids)}
-    widths: list[list[float]] = [[], []]
-    for i, k in where.items():
-        for axis, j in ((0, i + 1), (1, i + row_len)):
-            if axis == 0 and (i + 1) % row_len == 0:
-                continue  # end of a row
-            if j not in where:
-                continue
-            w = _profile_width(grey, points[k], points[where[j]])
-            if np.isfinite(w):
-                widths[axis].append(w)
-    per_axis = [float(np.median(w)) for w in widths if len(w) >= 2]
-    return max(per_axis) if per_axis else float("nan")
-
-
-def _profile_width(grey: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    """Rise width (px) of the edge crossing the middle of segment a-b: contrast / slope.
-
-    The profile stays within a fifth of the square on either side, inside the white margin
-    around the marker, so that the marker's own border does not count as the edge.
-    """
-    length = float(np.linalg.norm(b - a))
-    if length < 4.0:
-        return float("nan")
-    d = (b - a) / length
-    n = np.array([-d[1], d[0]])
-    half = max(min(0.2 * length, 4.0), 1.5)
-    s = np.arange(-half, half + 1e-9, 0.25)
-    pts = (a + b) / 2 + s[:, None] * n
-    prof = cv2.remap(
-        grey,
-        pts[:, 0].astype(np.float32).reshape(1, -1),
-        pts[:, 1].astype(np.float32).reshape(1, -1),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    ).ravel()
-    prof = np.convolve(prof.astype(np.float64), np.ones(3) / 3, mode="valid")  # tame noise
-    contrast = float(prof.max() - prof.min())
-    if contrast < 20:
-        return float("nan")  # too little contrast to judge
-    return contrast / (float(np.max(np.abs(np.diff(prof)))) / 0.25)
+        return why_blurred(det.sharpness, None, cfg.sharpness)  # the set's median: judge_set
 
 
 def guess_dictionary(image: np.ndarray, exclude: str) -> str | None:

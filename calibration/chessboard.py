@@ -15,13 +15,13 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from uvta.calibration.charuco import Detection, DetectionConfig, edge_width
+from uvta.calibration.charuco import Detection, DetectionConfig
+from uvta.calibration.sharpness import measure, why_blurred
 from uvta.rig_calibration import CalibrationError
 
+FULL_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 # FAST_CHECK turns an image without a board away in ~30 ms instead of ~0.5 s
-CLASSIC_FLAGS = (
-    cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-)
+CLASSIC_FLAGS = FULL_FLAGS | cv2.CALIB_CB_FAST_CHECK
 SB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY  # EXHAUSTIVE: 3 s a miss
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
 
@@ -84,8 +84,12 @@ class ChessboardDetector:
             if ok:
                 return pattern, self._subpix(grey, c.reshape(-1, 2), pattern)
         # both detectors find the board turned either way; the second pattern above only
-        # spares the classic one a miss, while the slow fallback tries one
+        # spares the classic one a miss, while the slow ones try one. FAST_CHECK misses
+        # some boards (large, soft squares at high resolution) the full search finds.
         pattern = self._patterns[0]
+        ok, c = cv2.findChessboardCorners(grey, pattern, flags=FULL_FLAGS)
+        if ok:
+            return pattern, self._subpix(grey, c.reshape(-1, 2), pattern)
         ok, c = cv2.findChessboardCornersSB(grey, pattern, flags=SB_FLAGS)
         if ok:
             return pattern, c.reshape(-1, 2).astype(np.float64)  # already sub-pixel
@@ -116,10 +120,6 @@ class ChessboardDetector:
         (cols, _), img = found
         ids = np.arange(len(img))
         det = Detection(name, size, ids, img, self.spec.corners(cols), 0)
-        det.edge_width_px = edge_width(grey, ids, img, cols + 1)
-        if not det.edge_width_px <= self.config.max_edge_width_px:
-            det.reason = (
-                f"blurred: edges {det.edge_width_px:.1f} px wide "
-                f"(max {self.config.max_edge_width_px})"
-            )
+        det.sharpness = measure(grey, ids, img, cols)
+        det.reason = why_blurred(det.sharpness, None, self.config.sharpness)
         return det

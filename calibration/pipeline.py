@@ -28,6 +28,7 @@ from uvta.calibration.views import (
     check_usable,
     detect_all,
     folder_images,
+    judge_set,
     read_episode,
     read_folder,
     unreadable_summary,
@@ -172,7 +173,7 @@ def run_extrinsics(
     rejected: Counter[str] = Counter(r.split(":")[0] for r in reasons if r)
     paired = [i for i, r in enumerate(reasons) if not r]
     wanted = set(_spread(paired, max_views))
-    found: list[tuple[int, Detection]] = []
+    seen: list[tuple[int, Detection]] = []
     for i, (_, jpeg) in enumerate(ep.images()):
         if i not in wanted:
             continue
@@ -185,11 +186,10 @@ def run_extrinsics(
                 f"--episode {episode.name}: images are {img.shape[1]}x{img.shape[0]} but the "
                 f"intrinsics are for {image_size[0]}x{image_size[1]}; calibrate this camera mode"
             )
-        det = detector.detect(img, f"frame_{i:05d}")
-        if det.usable:
-            found.append((i, det))
-        else:
-            rejected[det.reason.split(":")[0]] += 1
+        seen.append((i, detector.detect(img, f"frame_{i:05d}")))
+    judge_set([d for _, d in seen], detector.config)
+    found = [(i, d) for i, d in seen if d.usable]
+    rejected.update(d.reason.split(":")[0] for _, d in seen if not d.usable)
     rvecs, tvecs, rms = fisheye.solve_pnp(
         [d.object_points for _, d in found], [d.image_points for _, d in found], K, D
     )

@@ -15,8 +15,9 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from uvta.calibration.charuco import BoardDetector, Detection, guess_dictionary
+from uvta.calibration.charuco import BoardDetector, Detection, DetectionConfig, guess_dictionary
 from uvta.calibration.episode_io import Episode
+from uvta.calibration.sharpness import of_set, why_blurred
 from uvta.rig_calibration import CalibrationError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -28,6 +29,7 @@ class Detector(Protocol):
 
     kind: str
     spec: Any  # has describe() and to_dict()
+    config: DetectionConfig
 
     def detect(self, image: np.ndarray, name: str = "") -> Detection: ...
 
@@ -105,7 +107,19 @@ def detect_all(
         if len(samples) < 3:
             samples[name] = img
         out.append(detector.detect(img, name))
+    judge_set(out, detector.config)
     return out, samples
+
+
+def judge_set(detections: list[Detection], config: DetectionConfig) -> None:
+    """Reject as blurred the views much softer than the rest of the set (each detection
+    already judged itself against the fraction of a square)."""
+    views = of_set([d.sharpness for d in detections if len(d.ids)])
+    if views is None:
+        return
+    for d in detections:
+        if d.usable:
+            d.reason = why_blurred(d.sharpness, views, config.sharpness)
 
 
 def unreadable_summary(detections: list[Detection]) -> str | None:
@@ -161,6 +175,9 @@ def check_usable(
         )
     why = Counter(d.reason.split(":")[0] for d in images if not d.usable)
     listed = ", ".join(f"{k} {v}" for k, v in why.most_common())
+    blurred = [d for d in images if d.reason.startswith("blurred")]
+    if blurred:  # the measure, the limit and the flag of one of them
+        listed += f"; e.g. {blurred[0].name} {blurred[0].reason}"
     raise CalibrationError(
         f"{source}: only {len(good)} usable views of {n} images (need {min_views}; rejected: "
         f"{listed}); take more sharp views with most of the board in the image{also}"

@@ -295,7 +295,5 @@ def exact_detections(
         if len(ids) < 10:
             continue
         noisy = px[ids] + rng.normal(0.0, noise_px, (len(ids), 2))
-        out.append(
-            Detection(f"pose_{i:03d}", (intr.width, intr.height), ids, noisy, obj[ids], 0, 1.8)
-        )
+        out.append(Detection(f"pose_{i:03d}", (intr.width, intr.height), ids, noisy, obj[ids], 0))
     return out

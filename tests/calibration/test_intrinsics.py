@@ -1,6 +1,7 @@
 """uvta-calibrate intrinsics on rendered ChArUco views: a folder of files and an episode."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,15 @@ def test_blurred_and_partial_views_are_rejected(folder_run: dict, sim_views: Sim
     rejected = {r["view"].rsplit(".", 1)[0]: r["reason"] for r in folder_run["out"]["rejected"]}
     bad = [n for n, k in zip(sim_views.names, sim_views.kind, strict=True) if k != "good"]
     assert set(bad) <= set(rejected)
-    assert any(r.startswith("blurred") for r in rejected.values())
+    blurred = [r for r in rejected.values() if r.startswith("blurred")]
+    assert blurred
+    for r in blurred:  # the measure, the limit and the flag that changes it
+        assert re.fullmatch(
+            r"blurred: edges 0\.\d+ of a square wide \(\d+\.\d px of \d+\.\d\), "
+            r"(max 0\.\d+ \(--max-edge-width\)|\d\.\d\d x the set's median \d\.\d px, "
+            r"max \d\.\d\d x \((the set's spread; )?--max-edge-width-ratio \d(\.\d+)?\))",
+            r,
+        ), r
     used = {v["view"].rsplit(".", 1)[0] for v in folder_run["out"]["per_view"]}
     assert not used & set(bad)
 

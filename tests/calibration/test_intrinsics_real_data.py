@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from uvta.calibration.charuco import DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.cli import main
 
@@ -158,7 +157,7 @@ def photo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
     err = io.StringIO()  # capsys is per test; this run is shared by several
     args = ["--rig-calibration", str(rig), "intrinsics", "--images", str(folder)]
     args += ["--pattern", "chessboard", "--squares-x", "9", "--squares-y", "7"]
-    args += ["--max-edge-width", "4", "--out", str(out)]  # the lens is soft: keep every view
+    args += ["--out", str(out)]  # the default limits: sharpness is judged against the set
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         assert main(args) == 0, err.getvalue()
     return json.loads(out.read_text()), err.getvalue()
@@ -177,7 +176,7 @@ def test_real_photos_held_out_error_matches_opencvs_on_the_same_folds(
 ) -> None:
     doc, _ = photo_run
     spec = ChessboardSpec(9, 7, 0.025)
-    det = ChessboardDetector(spec, DetectionConfig(max_edge_width_px=4.0))
+    det = ChessboardDetector(spec)
     names = [v["view"] for v in doc["per_view"]]
     views = [
         det.detect(cv2.imread(str(PHOTOS / n), cv2.IMREAD_GRAYSCALE)).image_points for n in names
