@@ -44,7 +44,7 @@ class Weights:
 
     @property
     def frame_dt(self) -> float:
-        """s, the time step when the caller gives none."""
+        """s, the nominal frame period: the time step when the caller gives none."""
         return 1.0 / self.frame_rate
 
     def temporal(self, dt: float | None = None) -> float:
@@ -73,8 +73,9 @@ class SolverSettings:
     ftol_stall: float = 1e-3  # an accepted step gaining less than this fraction ends it
     min_step: float = 1e-9  # rad: a step below this ends the solve
     fallback: bool = True  # retry a failed solve with ipopt
-    # Rate limit: a step dt seconds after the previous one (dt given to the solve) moves each
-    # joint by at most this fraction of its URDF velocity limit times dt; 0 turns it off.
+    # Rate limit: a step dt seconds after the previous one (the solve's dt, else the nominal
+    # frame period) moves each joint by at most this fraction of its URDF velocity limit
+    # times dt; 0 turns it off.
     speed_limit: float = 0.8
     qpsol: str = "daqp"  # QP of each step: "daqp" (compiled from CasADi's copy) or "qrqp"
 

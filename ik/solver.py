@@ -149,16 +149,25 @@ class SharpaIK:
         return np.asarray(self._fk(np.asarray(q, dtype=np.float64))[0]).T.copy()
 
     def solve(
-        self, tips: np.ndarray, q_prev: np.ndarray | None = None, dt: float | None = None
+        self,
+        tips: np.ndarray,
+        q_prev: np.ndarray | None = None,
+        dt: float | None = None,
+        *,
+        one_off: bool = False,
     ) -> np.ndarray:
         """Joint angles (22,) for fingertip targets (5, 3) positions or (5, 4, 4) poses.
 
         `q_prev` is the warm start and the reference of the temporal term; by default the
         previous solution of this solver. `dt` (s) is the time since that posture: it
-        scales the temporal term (default: one frame at the config's frame rate) and, only
-        when given, sets the rate limit (no joint faster than `speed_limit` times its
-        velocity limit). After `reset` the solve starts cold from the neutral posture, with
-        the temporal term of a posture one second old (it only picks among equally good
+        scales the temporal term and sets the rate limit (no joint faster than
+        `speed_limit` times its velocity limit); by default one nominal frame period,
+        `config.weights.frame_dt` (1 / frame_rate: 1/30 s unless the config says), so a
+        stream solved frame by frame with `solve(tips, q_prev)` is smooth. `one_off=True`
+        (without `dt`) says there is no history: `q_prev` is only the warm start and the
+        temporal term's reference at one frame's weight, and no rate limit holds. After
+        `reset`, with no `q_prev`, the solve starts cold from the neutral posture, with the
+        temporal term of a posture one second old (it only picks among equally good
         answers) and no rate limit.
         """
         t0 = time.perf_counter()
@@ -166,16 +175,20 @@ class SharpaIK:
         cold = False
         if dt is not None and not (np.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        if one_off and dt is not None:
+            raise ValueError("one_off=True is a solve without a time step: give dt or one_off")
         if q_prev is not None:
             ref = _joints(q_prev)
         elif self._last is None:
             ref, dt, cold = self.neutral, COLD_DT, True
         else:
             ref = self._last
+        if dt is None:
+            dt = self.config.weights.frame_dt
         q0 = np.clip(ref, self.model.lower, self.model.upper)
         params = self._step.inputs[1]
         pack_params(pos, dirs, q0, self.config.weights.temporal(dt), out=params)
-        self._bounds(q0, None if cold else dt)
+        self._bounds(q0, None if cold or one_off else dt)
         if self.method == "gn":
             q = self._solve_gn(self._start(q0), t0)
         else:
@@ -189,7 +202,7 @@ class SharpaIK:
         self, tips: np.ndarray, q_prev: np.ndarray | None = None, dt: float | None = None
     ) -> np.ndarray:
         """Joint angles (N, 22) for a sequence of targets (N, 5, 3) or (N, 5, 4, 4), `dt`
-        seconds apart (see `solve`)."""
+        seconds apart (default: the nominal frame period; see `solve`)."""
         tips = np.asarray(tips, dtype=np.float64)
         if tips.ndim not in (3, 4):
             raise ValueError(f"tips must be (N, 5, 3) or (N, 5, 4, 4), got {tips.shape}")

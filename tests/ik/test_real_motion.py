@@ -58,13 +58,45 @@ def test_smooth_and_accurate_on_real_motion(
 ) -> None:
     tips, (q, _, _) = clip[name], solved[name]
     step = np.abs(np.diff(q, axis=0)).max(axis=1)
-    still = np.linalg.norm(np.diff(tips, axis=0), axis=-1).max(axis=1) < 0.005
-    assert still.sum() > 300  # the clip has plenty of quiet frames to hold this on
-    assert not np.any(step[still] > 0.5)
+    still = steps_where_still(tips, q)
+    assert len(still) > 300  # the clip has plenty of quiet frames to hold this on
+    assert not np.any(still > 0.5)
     assert (step > 0.5).sum() <= DEX_STEPS_OVER_HALF_RAD[name]
     err = np.linalg.norm(solver.model.tips(q) - tips, axis=-1)
     assert np.percentile(err, 95) <= 1.1 * TIP_P95_BEFORE[name]
     assert np.all(q >= solver.model.lower) and np.all(q <= solver.model.upper)
+
+
+def steps_where_still(tips: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The largest joint step (rad) of each frame where no fingertip target moved 5 mm."""
+    step = np.abs(np.diff(q, axis=0)).max(axis=1)
+    still = np.linalg.norm(np.diff(tips, axis=0), axis=-1).max(axis=1) < 0.005
+    return step[still]
+
+
+@pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
+def test_the_obvious_call_is_as_smooth_and_accurate_as_with_dt(
+    name: str, clip: dict, solved: dict, solver: SharpaIK
+) -> None:
+    # solve(tips, q_prev) frame by frame, no dt: the nominal frame period (the config's
+    # 30 Hz, the clip's rate) holds the rate limit; one-off solves of the same frames do not.
+    tips, q_dt = clip[name], solved[name][0]
+    assert solver.config.weights.frame_dt == pytest.approx(1.0 / 30.0)
+    q, q_one_off = np.empty_like(q_dt), np.empty_like(q_dt)
+    for out, kw in ((q, {}), (q_one_off, {"one_off": True})):
+        solver.reset()
+        q_prev = None
+        for k, frame in enumerate(tips):
+            q_prev = out[k] = solver.solve(frame, q_prev, **kw)
+    assert steps_where_still(tips, q).max() <= 0.5
+    # over the whole clip (glitches included): as few steps over 0.5 rad as with dt, where
+    # the one-off solves take many more
+    over = [int((np.abs(np.diff(x, axis=0)).max(axis=1) > 0.5).sum()) for x in (q, q_dt)]
+    assert over[0] == over[1] <= DEX_STEPS_OVER_HALF_RAD[name]
+    assert (np.abs(np.diff(q_one_off, axis=0)).max(axis=1) > 0.5).sum() > 3 * over[0] + 5
+    err, err_dt = (np.linalg.norm(solver.model.tips(x) - tips, axis=-1) for x in (q, q_dt))
+    assert np.percentile(err, 95) == pytest.approx(np.percentile(err_dt, 95), abs=1e-6)
+    assert err.mean() == pytest.approx(err_dt.mean(), abs=1e-6)
 
 
 @pytest.mark.parametrize("name", list(TIP_P95_BEFORE))
@@ -119,7 +151,7 @@ def test_out_of_reach_is_a_lower_bound_of_the_tip_error(
 
 def test_a_target_leaving_reach_keeps_the_posture_continuous(solver: SharpaIK) -> None:
     # The middle fingertip moves out along its finger, from well inside its reach to 40 mm
-    # beyond, 1 mm a frame, the other fingers still: no rate limit (no dt), so any
+    # beyond, 1 mm a frame, the other fingers still: no rate limit (one-off solves), so any
     # smoothness is the problem's own.
     q_open = np.clip(0.15 * solver.model.upper, solver.model.lower, solver.model.upper)
     tips = solver.model.tips(q_open)
@@ -130,7 +162,7 @@ def test_a_target_leaving_reach_keeps_the_posture_continuous(solver: SharpaIK) -
     for d in np.arange(-0.02, 0.04, 0.001):
         frame = tips.copy()
         frame[2] = tips[2] + d * direction
-        q = solver.solve(frame)
+        q = solver.solve(frame, one_off=True)
         if q_prev is not None:
             steps.append(np.abs(q - q_prev).max())
         beyond.append(solver.status.out_of_reach[2])

@@ -74,7 +74,7 @@ def pinches(ik: SharpaIK) -> list[tuple[int, np.ndarray]]:
     for f in (1, 2, 3, 4):
         tips = ik.model.tips(ik.neutral)
         tips[0] = tips[f] + [0.012, 0.0, 0.0]  # the thumb pad just palmar of the finger's
-        out.append((f, ik.solve(tips, ik.neutral)))
+        out.append((f, ik.solve(tips, ik.neutral, one_off=True)))
     return out
 
 
@@ -86,7 +86,7 @@ def test_unreachable_human_pinch_stays_a_pinch_in_bounded_time(solver: SharpaIK)
         d_human = np.linalg.norm(human[0] - human[f])
         assert d_human < 0.030
         t0 = time.perf_counter()
-        q = solver.solve(human, q_pinch)
+        q = solver.solve(human, q_pinch, one_off=True)
         assert time.perf_counter() - t0 < 0.5
         assert solver.status.tip_error.max() > 0.005  # really out of reach
         tips = solver.model.tips(q)
@@ -95,7 +95,7 @@ def test_unreachable_human_pinch_stays_a_pinch_in_bounded_time(solver: SharpaIK)
         assert abs(d_robot - d_human) < 0.003  # the pinch keeps its size (~8 mm more without)
         assert within_limits(solver, q)
         # The best compromise: no worse than ipopt on the same problem from the same start.
-        ipopt.solve(human, q_pinch)
+        ipopt.solve(human, q_pinch, one_off=True)
         assert solver.status.objective <= 1.01 * ipopt.status.objective + 1e-3
 
 
@@ -180,7 +180,8 @@ def test_interpreted_and_compiled_steps_agree(solver: SharpaIK) -> None:
     rng = np.random.default_rng(13)
     for q_true in rng.uniform(solver.model.lower, solver.model.upper, (3, 22)):
         target = solver.model.tips(q_true)
-        a, b = solver.solve(target, solver.neutral), slow.solve(target, solver.neutral)
+        a = solver.solve(target, solver.neutral, one_off=True)
+        b = slow.solve(target, solver.neutral, one_off=True)
         assert np.abs(a - b).max() < 1e-6
 
 
@@ -212,7 +213,10 @@ def test_vendor_urdf_gives_the_same_answers(
     vendor = SharpaIK(urdf=reference_urdf, cache_dir=ik_cache)
     target = solver.model.tips(solver.neutral * 1.3)
     assert (
-        np.abs(vendor.solve(target, solver.neutral) - solver.solve(target, solver.neutral)).max()
+        np.abs(
+            vendor.solve(target, solver.neutral, one_off=True)
+            - solver.solve(target, solver.neutral, one_off=True)
+        ).max()
         < 1e-9
     )
 
@@ -257,5 +261,14 @@ def test_rate_limit_scales_with_dt(solver: SharpaIK) -> None:
         q = solver.solve(far, q0, dt=dt)
         assert np.all(np.abs(q - q0) <= most * dt + 1e-9)
         assert np.abs(q - q0).max() > 0.5 * (most * dt).min()  # it does move, up to the limit
+    # No dt: one nominal frame of the config (30 Hz), the same answer as saying dt = 1/30 s.
+    nominal = solver.config.weights.frame_dt
+    q = solver.solve(far, q0)
+    assert np.all(np.abs(q - q0) <= most * nominal + 1e-9)
+    assert np.array_equal(q, solver.solve(far, q0, dt=nominal))
+    # A one-off solve says so, and then no rate limit holds.
+    assert np.any(np.abs(solver.solve(far, q0, one_off=True) - q0) > 2 * most * nominal)
     with pytest.raises(ValueError, match="dt must be a positive"):
         solver.solve(far, q0, dt=0.0)
+    with pytest.raises(ValueError, match="one_off"):
+        solver.solve(far, q0, dt=nominal, one_off=True)
