@@ -81,7 +81,7 @@ def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
         default=limits.max_ratio,
         metavar="RATIO",
         help="views whose edges are more than this many times as wide as the set's median "
-        f"are blurred ({limits.max_ratio:g})",
+        f"(or beyond the set's own spread, if wider) are blurred ({limits.max_ratio:g})",
     )
 
 

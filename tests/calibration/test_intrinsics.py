@@ -172,3 +172,23 @@ def test_high_resolution_noisy_corners_pass_the_default_rms_limit(tmp_path: Path
     res = json.loads(out.read_text())
     assert 1.1 < res["rms_px"] < 1.5 and abs(res["max_rms_px"] - np.hypot(1920, 1208) / 1000) < 1e-9
     assert abs(res["K"][0][0] / 696.0 - 1) < 0.005 and res["held_out"] is None
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [
+        ("--max-edge-width", "2.5", "fraction of the square's size"),  # the old pixels
+        ("--max-edge-width", "wide", "not a number"),
+        ("--max-edge-width-ratio", "0.9", "at least 1"),
+    ],
+)
+def test_a_blur_limit_out_of_range_is_one_line(
+    flag: str, value: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    args = ["--rig-calibration", str(tmp_path / "rig.json"), "intrinsics"]
+    with pytest.raises(SystemExit) as stop:
+        main([*args, "--images", str(tmp_path), flag, value])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert flag in err and says in err and "Traceback" not in err
+    assert not (tmp_path / "rig.json").exists()
