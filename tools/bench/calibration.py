@@ -35,6 +35,7 @@ from uvta.calibration.extrinsics import difference
 from uvta.calibration.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate
 from uvta.calibration.pipeline import run_extrinsics
 from uvta.calibration.points import load_points
+from uvta.calibration.sharpness import SharpnessLimits
 from uvta.sim.calibration_episode import SimEpisodeConfig, sim_episode
 from uvta.sim.calibration_views import SimConfig, exact_detections, sample_poses, simulate_views
 from uvta.sim.fisheye_render import FisheyeIntrinsics
@@ -85,7 +86,7 @@ def speed_sets() -> list[tuple[str, list[Detection]]]:
     if photos.is_dir():
         # every detected board, soft ones too: both solvers get the same corners
         det = ChessboardDetector(
-            ChessboardSpec(9, 7, 0.025), DetectionConfig(max_edge_width_px=np.inf)
+            ChessboardSpec(9, 7, 0.025), DetectionConfig(sharpness=SharpnessLimits(np.inf))
         )
         views = [det.detect(cv2.imread(str(p), 0), p.name) for p in sorted(photos.glob("*.png"))]
         sets.append(("real chessboard photos, 800x503", [v for v in views if len(v.ids)]))
