@@ -28,7 +28,7 @@ from uvta.calibration.intrinsics import (
 )
 from uvta.calibration.pairing import PairingConfig
 from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsics
-from uvta.calibration.sharpness import SharpnessLimits
+from uvta.calibration.sharpness import SharpnessLimits, fraction_arg, ratio_arg
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
@@ -69,7 +69,7 @@ def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
     limits = SharpnessLimits()
     g.add_argument(
         "--max-edge-width",
-        type=_edge_fraction,
+        type=fraction_arg,
         default=limits.max_fraction,
         metavar="FRACTION",
         help="views whose edges are wider than this fraction of a square (as imaged) are "
@@ -77,36 +77,12 @@ def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
     )
     g.add_argument(
         "--max-edge-width-ratio",
-        type=_edge_ratio,
+        type=ratio_arg,
         default=limits.max_ratio,
         metavar="RATIO",
         help="views whose edges are more than this many times as wide as the set's median "
         f"(or beyond the set's own spread, if wider) are blurred ({limits.max_ratio:g})",
     )
-
-
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-
-
-def _edge_fraction(text: str) -> float:
-    v = _number(text)
-    if not 0.0 < v <= 1.0:  # also refuses nan
-        raise argparse.ArgumentTypeError(
-            f"{text}: a fraction of the square's size in the image, above 0 and at most 1 "
-            "(no longer pixels: 0.25 is an edge a quarter of a square wide)"
-        )
-    return v
-
-
-def _edge_ratio(text: str) -> float:
-    v = _number(text)
-    if not v >= 1.0:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"{text}: times the set's median, at least 1")
-    return v
 
 
 def _detector(args: argparse.Namespace) -> BoardDetector | ChessboardDetector:

@@ -10,6 +10,7 @@ with none spoiled; a sharp set's 1.7-2.1 px, where one of 3.5 px moved).
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 
 import cv2
@@ -156,3 +157,29 @@ def why_blurred(m: Sharpness, views: SetSharpness | None, limits: SharpnessLimit
         f"blurred: {measured}, {ratio:.2f} x the set's median {views.median_px:.1f} px, "
         f"max {most:.2f} x ({why} {limits.max_ratio:g})"
     )
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def fraction_arg(text: str) -> float:
+    """argparse type of --max-edge-width: a fraction of a square, in (0, 1]."""
+    v = _number(text)
+    if not 0.0 < v <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(
+            f"{text}: a fraction of the square's size in the image, above 0 and at most 1 "
+            "(no longer pixels: 0.25 is an edge a quarter of a square wide)"
+        )
+    return v
+
+
+def ratio_arg(text: str) -> float:
+    """argparse type of --max-edge-width-ratio: at least 1."""
+    v = _number(text)
+    if not v >= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text}: times the set's median, at least 1")
+    return v
