@@ -168,7 +168,7 @@ class BoardDetector:
         need = max(cfg.min_corners, int(np.ceil(cfg.min_corner_fraction * self.spec.n_corners)))
         if len(det.ids) < need:
             return f"partial: {len(det.ids)} of {self.spec.n_corners} corners (need {need})"
-        return why_blurred(det.sharpness, None, cfg.sharpness)  # the set's median: judge_set
+        return why_blurred(det.sharpness, None, cfg.sharpness)  # against the set: views.judge_set
 
 
 def guess_dictionary(image: np.ndarray, exclude: str) -> str | None:
