@@ -28,6 +28,7 @@ from uvta.calibration.intrinsics import (
 )
 from uvta.calibration.pairing import PairingConfig
 from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsics
+from uvta.calibration.sharpness import SharpnessLimits, fraction_arg, ratio_arg
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
@@ -65,16 +66,28 @@ def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
         default=0.4,
         help="views with fewer of the board's corners are partial (0.4)",
     )
+    limits = SharpnessLimits()
     g.add_argument(
         "--max-edge-width",
-        type=float,
-        default=2.5,
-        help="views with wider (blurred) edges are rejected, px (2.5)",
+        type=fraction_arg,
+        default=limits.max_fraction,
+        metavar="FRACTION",
+        help="views whose edges are wider than this fraction of a square (as imaged) are "
+        f"blurred; the same at any resolution ({limits.max_fraction:g})",
+    )
+    g.add_argument(
+        "--max-edge-width-ratio",
+        type=ratio_arg,
+        default=limits.max_ratio,
+        metavar="RATIO",
+        help="views whose edges are more than this many times as wide as the set's median "
+        f"(or beyond the set's own spread, if wider) are blurred ({limits.max_ratio:g})",
     )
 
 
 def _detector(args: argparse.Namespace) -> BoardDetector | ChessboardDetector:
-    cfg = DetectionConfig(args.min_corners_fraction, max_edge_width_px=args.max_edge_width)
+    sharpness = SharpnessLimits(args.max_edge_width, args.max_edge_width_ratio)
+    cfg = DetectionConfig(args.min_corners_fraction, sharpness=sharpness)
     if getattr(args, "pattern", "charuco") == "chessboard":
         return ChessboardDetector(ChessboardSpec(args.squares_x, args.squares_y, args.square), cfg)
     spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)

@@ -1,6 +1,7 @@
 """uvta-calibrate intrinsics on rendered ChArUco views: a folder of files and an episode."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,15 @@ def test_blurred_and_partial_views_are_rejected(folder_run: dict, sim_views: Sim
     rejected = {r["view"].rsplit(".", 1)[0]: r["reason"] for r in folder_run["out"]["rejected"]}
     bad = [n for n, k in zip(sim_views.names, sim_views.kind, strict=True) if k != "good"]
     assert set(bad) <= set(rejected)
-    assert any(r.startswith("blurred") for r in rejected.values())
+    blurred = [r for r in rejected.values() if r.startswith("blurred")]
+    assert blurred
+    for r in blurred:  # the measure, the limit and the flag that changes it
+        assert re.fullmatch(
+            r"blurred: edges 0\.\d+ of a square wide \(\d+\.\d px of \d+\.\d\), "
+            r"(max 0\.\d+ \(--max-edge-width\)|\d\.\d\d x the set's median \d\.\d px, "
+            r"max \d\.\d\d x \((the set's spread; )?--max-edge-width-ratio \d(\.\d+)?\))",
+            r,
+        ), r
     used = {v["view"].rsplit(".", 1)[0] for v in folder_run["out"]["per_view"]}
     assert not used & set(bad)
 
@@ -163,3 +172,23 @@ def test_high_resolution_noisy_corners_pass_the_default_rms_limit(tmp_path: Path
     res = json.loads(out.read_text())
     assert 1.1 < res["rms_px"] < 1.5 and abs(res["max_rms_px"] - np.hypot(1920, 1208) / 1000) < 1e-9
     assert abs(res["K"][0][0] / 696.0 - 1) < 0.005 and res["held_out"] is None
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [
+        ("--max-edge-width", "2.5", "fraction of the square's size"),  # the old pixels
+        ("--max-edge-width", "wide", "not a number"),
+        ("--max-edge-width-ratio", "0.9", "at least 1"),
+    ],
+)
+def test_a_blur_limit_out_of_range_is_one_line(
+    flag: str, value: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    args = ["--rig-calibration", str(tmp_path / "rig.json"), "intrinsics"]
+    with pytest.raises(SystemExit) as stop:
+        main([*args, "--images", str(tmp_path), flag, value])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert flag in err and says in err and "Traceback" not in err
+    assert not (tmp_path / "rig.json").exists()
