@@ -48,6 +48,14 @@ class Score:
     achieved: tuple[str, ...]
     score: Fraction
     full: bool
+    #: The branch taken once the cup was lifted: True if it went to the bowl (pour), False if
+    #: not (put back), None if it was never lifted. Right when it equals `full`.
+    to_bowl: bool | None = None
+
+    @property
+    def decided_right(self) -> bool | None:
+        """Whether a lifted cup took its fill's branch (None: never lifted)."""
+        return None if self.to_bowl is None else self.to_bowl == self.full
 
 
 def _tilt_deg(cup: np.ndarray) -> float:
@@ -84,10 +92,11 @@ def score_rollout(log: RolloutLog) -> Score:
     after = steps[lifted[0] :]
     axis_xy = [s.cup[:2, 3] + s.cup[:2, 2] * CUP_HEIGHT / 2 for s in after]
     at_bowl = np.array([np.linalg.norm(p - bowl) < NEAR_BOWL_M for p in axis_xy])
+    to_bowl = bool(at_bowl.any())
     if lay.full:
         over = [k for k, s in enumerate(after) if at_bowl[k] and s.cup[2, 3] > BOWL_HEIGHT]
         if not over:
-            return _done(achieved, lay.full)
+            return _done(achieved, lay.full, to_bowl)
         achieved.append("transport")
         for s in after[over[0] :]:
             mouth = s.cup[:3, 3] + s.cup[:3, 2] * CUP_HEIGHT
@@ -95,11 +104,11 @@ def score_rollout(log: RolloutLog) -> Score:
                     and np.linalg.norm(mouth[:2] - bowl) < BOWL_RADIUS):  # fmt: skip
                 achieved.append("dispense")
                 break
-        return _done(achieved, lay.full)
+        return _done(achieved, lay.full, to_bowl)
     down = [k for k, s in enumerate(after) if s.cup_on_table and s.cup[2, 3] < 0.01
             and _tilt_deg(s.cup) < UPRIGHT_DEG]  # fmt: skip
     if not down or at_bowl[: down[0] + 1].any():
-        return _done(achieved, lay.full)
+        return _done(achieved, lay.full, to_bowl)
     achieved.append("transport")
     rest = after[down[0] :]
     free = np.array([not s.hand_on_cup and s.cup_on_table and _tilt_deg(s.cup) < UPRIGHT_DEG
@@ -107,11 +116,11 @@ def score_rollout(log: RolloutLog) -> Score:
                      for s in rest])  # fmt: skip
     if _run_end(free, round(RELEASE_S * CONTROL_HZ)) >= 0 and not at_bowl.any():
         achieved.append("dispense")
-    return _done(achieved, lay.full)
+    return _done(achieved, lay.full, to_bowl)
 
 
-def _done(achieved: list[str], full: bool) -> Score:
-    return Score(tuple(achieved), rollout_score(TASK, achieved), full)
+def _done(achieved: list[str], full: bool, to_bowl: bool | None = None) -> Score:
+    return Score(tuple(achieved), rollout_score(TASK, achieved), full, to_bowl)
 
 
 __all__ = ["KEYS", "TASK", "Score", "score_rollout"]

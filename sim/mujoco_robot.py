@@ -142,10 +142,13 @@ class SimRobot:
 
     # -- uvta.training.policy.Controller ------------------------------------------------------
     def observe(self) -> Observation:
-        """Wrist image, raw tactile token, measured wrist pose and joints, now.
+        """Wrist image, raw tactile token, measured wrist pose and joints, now."""
+        return self.observation_of(self.last)
 
-        The image is the logged JPEG decoded, as training decodes the recorded one."""
-        s = self.last
+    def observation_of(self, s: StepLog) -> Observation:
+        """What the robot gave the policy at logged period `s`.
+
+        The image is the logged JPEG decoded whole, as training decodes the recorded one."""
         if s.jpeg is not None:
             image = cv2.imdecode(np.frombuffer(s.jpeg, np.uint8), cv2.IMREAD_COLOR)
         else:

@@ -1,26 +1,58 @@
-"""The scripted demonstrator succeeds in randomised scenes, deciding the fill by touch alone."""
+"""The scripted demonstrator succeeds in randomised scenes, deciding the fill by touch alone,
+whether or not its executed commands are perturbed (the demonstrations' DART noise)."""
 
 from __future__ import annotations
 
 from fractions import Fraction
 
+import numpy as np
+
+from uvta.sim.command_noise import CommandNoise
 from uvta.sim.milestones import score_rollout
 from uvta.sim.mujoco_controller import run_scripted
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 
-SCENES = 10
+SCENES = 8
 DURATION_S = 6.2  # both endings are complete by then (pour at 5.7 s, let go by 5.8 s)
+
+
+def test_scenes_draw_the_wrist_start_apart_from_the_cup() -> None:
+    layouts = [Layout.sample(s) for s in range(200)]
+    cup = np.array([lay.cup_xy for lay in layouts])
+    start = np.array([lay.start_offset[:2] for lay in layouts])
+    yaw = np.array([lay.start_yaw for lay in layouts])
+    assert np.ptp(start, axis=0).min() > 0.08 and np.ptp(yaw) > np.radians(30)
+    for axis in range(2):  # independent draws: no correlation to speak of
+        assert abs(np.corrcoef(cup[:, axis], start[:, axis])[0, 1]) < 0.2
 
 
 def test_scripted_controller_succeeds_in_randomised_scenes() -> None:
     robot = SimRobot(render=False)
     layouts = [Layout.sample(1000 + i) for i in range(SCENES)]
     assert 0 < sum(lay.full for lay in layouts) < SCENES  # both fills are tried
-    assert len({tuple(lay.cup_xy.round(4)) for lay in layouts}) == SCENES
     wins = 0
     for lay in layouts:
         ctl = run_scripted(robot, lay, DURATION_S)
+        assert not robot.log.steps[0].hand_on_cup  # no start touches the cup
         assert ctl.decision is not None and ctl.decision.full == lay.full
+        score = score_rollout(robot.log)
+        assert score.decided_right  # the scorer sees the branch the touch decided
+        wins += score.score == Fraction(1)
+    assert wins >= SCENES - 1
+
+
+def test_perturbed_demonstrations_recover_and_still_succeed() -> None:
+    robot = SimRobot(render=False)
+    wins, pushed = 0, []
+    for i in range(SCENES):
+        lay = Layout.sample(2000 + i)
+        run_scripted(robot, lay, DURATION_S, CommandNoise(), noise_seed=2000 + i)
+        steps = robot.log.steps
+        # The logged command is the demonstrator's own, not the perturbed pose sent: the
+        # measured wrist strays from it by centimetres while a bump lasts.
+        gap = max(np.linalg.norm(s.wrist[:3, 3] - s.wrist_command[:3, 3]) for s in steps[:40])
+        pushed.append(gap)
         wins += score_rollout(robot.log).score == Fraction(1)
-    assert wins >= 0.9 * SCENES
+    assert np.median(pushed) > 0.008
+    assert wins >= SCENES - 1

@@ -22,7 +22,10 @@ EXECUTE = 8  # waypoints executed per plan, as deployed
 
 @pytest.mark.parametrize("seed", [0, 1])  # scene 0 holds water, scene 1 does not
 def test_replayed_training_actions_succeed(seed: int, tmp_path: Path) -> None:
-    options = RobotSimOptions(seed=seed, duration_s=7.0, camera_width=160, camera_height=120)
+    # Unperturbed: with the demonstrations' DART noise the actions correct a push that a
+    # replay from the unpushed wrist never had.
+    options = RobotSimOptions(seed=seed, duration_s=7.0, camera_width=160, camera_height=120,
+                              command_noise=False)  # fmt: skip
     path = tmp_path / "demo.mcap"
     meta = session_metadata(options, "liquid_transfer", "demo", "test", "2026-12-17T10:00:00")
     demo = write_robot_episode(path, options, meta)
