@@ -73,7 +73,9 @@ def _resnet(cfg: ModelConfig) -> nn.Module:
     return nn.Sequential(trunk, keypoints, head)
 
 
-def random_shift(image: torch.Tensor, pad: int, generator: torch.Generator | None = None):
+def random_shift(
+    image: torch.Tensor, pad: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Each image of a uint8 (B, 3, S, S) batch moved by up to `pad` pixels (edges repeated)."""
     if pad <= 0:
         return image
