@@ -23,6 +23,7 @@ from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.archive.writer import MAGIC
 from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint
 from uvta.capture.viewer import (
+    LOOPBACK,
     ViewerError,
     ViewerServer,
     check_viewer_url,
@@ -61,12 +62,33 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument(
         "--web", action="store_true", help="serve a web viewer on 127.0.0.1 until Ctrl-C"
     )
+    p.add_argument(
+        "--port",
+        type=int,
+        metavar="N",
+        help="with --web: the web viewer's port (default 9090, or a free one if taken); its "
+        "gRPC server takes 9876 or a free one",
+    )
+    p.add_argument(
+        "--bind",
+        default=LOOPBACK,
+        metavar="ADDR",
+        help=f"with --web: the address to listen on ({LOOPBACK}); any other is reachable by "
+        "others and the viewer has no authentication (prefer SSH port forwarding)",
+    )
     out.add_argument("--url", help="stream to a running viewer, e.g. rerun+http://HOST:9876/proxy")
+    out.add_argument(
+        "--report",
+        type=Path,
+        metavar="OUT",
+        help="write a static HTML QA site of the episodes under the folder named (OUT/index.html "
+        "and one page each); pages already in OUT are kept unless --force",
+    )
     p.add_argument(
         "--force",
         action="store_true",
         help="let --save replace an existing file that is not an .rrd recording (never an "
-        "episode being reviewed)",
+        "episode being reviewed); let --report rewrite pages it wrote before",
     )
     return p
 
@@ -169,10 +191,13 @@ def _view(args: argparse.Namespace, episodes: list[Episode], out: TextIO) -> Non
         _stream(episodes, lambda rec: connect_viewer(rec, args.url, bp))
         print(f"sent {len(episodes)} episode(s) to {args.url}", file=out)
     elif args.web:
-        server = ViewerServer()
+        port = 9090 if args.port is None else args.port
+        server = ViewerServer(web_port=port, bind=args.bind, exact_port=args.port is not None)
         try:
             _stream(episodes, lambda rec: connect_viewer(rec, server.grpc_url, bp))
             wait = _until_interrupted()
+            if server.no_auth_line():
+                print(f"uvta-review: {server.no_auth_line()}", file=sys.stderr)
             print(f"open {server.web_url}  (Ctrl-C to stop serving)", file=out, flush=True)
             wait()
         finally:
@@ -218,32 +243,33 @@ def _damage(ep: Episode) -> str:
 
 def summary_rows(root: Path) -> list[list[str]]:
     """One row per episode under `root`: the columns of `uvta-review --summary`."""
-    rows = []
-    for path in find_episodes(root):
-        size = f"{path.stat().st_size / 1e6:.1f} MB"
-        try:
-            ep = open_episode(path)
-        except ArchiveError as e:
-            rows.append([path.stem, "-", "-", "-", "-", "-", "UNREADABLE", "-", size, str(e)])
-            continue
-        damage = _damage(ep)
-        s, cal = ep.session, ep.calibration
-        duration, rates = _rates(ep)
-        streams = ", ".join(f"{k} {v:.0f}" for k, v in rates.items())
-        drops = {k[6:]: int(v) for k, v in ep.summary.items() if k.startswith("drops.")}
-        lost = ", ".join(f"{k} {n}" for k, n in sorted(drops.items()) if n) or "0"
-        if not ep.summary:
-            flag = "repaired" if "uvta.repair" in ep.metadata else "?"
-        else:
-            flag = "DEGRADED" if ep.summary.get("degraded") == "true" else "ok"
-        if damage:
-            flag = "DAMAGED"
-        cal_id = cal.get("calibration_id") or s.get("calibration_id") or "uncalibrated"
-        date = s.get("start_time", "")[:16].replace("T", " ")
-        row = [path.stem, s.get("task", "?"), date, f"{duration:.1f} s", streams, lost, flag]
-        problems = damage or ep.summary.get("problems", "")
-        rows.append([*row, cal_id, size, problems])
-    return rows
+    return [summary_row(path) for path in find_episodes(root)]
+
+
+def summary_row(path: Path) -> list[str]:
+    """One episode's row of `uvta-review --summary`, then its problems (or why it is unreadable)."""
+    size = f"{path.stat().st_size / 1e6:.1f} MB"
+    try:
+        ep = open_episode(path)
+    except ArchiveError as e:
+        return [path.stem, "-", "-", "-", "-", "-", "UNREADABLE", "-", size, str(e)]
+    damage = _damage(ep)
+    s, cal = ep.session, ep.calibration
+    duration, rates = _rates(ep)
+    streams = ", ".join(f"{k} {v:.0f}" for k, v in rates.items())
+    drops = {k[6:]: int(v) for k, v in ep.summary.items() if k.startswith("drops.")}
+    lost = ", ".join(f"{k} {n}" for k, n in sorted(drops.items()) if n) or "0"
+    if not ep.summary:
+        flag = "repaired" if "uvta.repair" in ep.metadata else "?"
+    else:
+        flag = "DEGRADED" if ep.summary.get("degraded") == "true" else "ok"
+    if damage:
+        flag = "DAMAGED"
+    cal_id = cal.get("calibration_id") or s.get("calibration_id") or "uncalibrated"
+    date = s.get("start_time", "")[:16].replace("T", " ")
+    row = [path.stem, s.get("task", "?"), date, f"{duration:.1f} s", streams, lost, flag]
+    problems = damage or ep.summary.get("problems", "")
+    return [*row, cal_id, size, problems]
 
 
 _HEADER = ["episode", "task", "date", "duration", "streams (Hz)", "drops", "flag", "calibration"]
@@ -262,6 +288,20 @@ def print_summary(root: Path, out: TextIO) -> int:
     return len(rows)
 
 
+def _report(args: argparse.Namespace, out: TextIO) -> int:
+    from uvta.capture.report import PageState, ReportError, write_report  # matplotlib: slow
+
+    if len(args.episodes) != 1 or not args.episodes[0].exists():
+        raise UsageError("--report OUT: name one archive folder (or episode file) to report on")
+    try:
+        res = write_report(args.episodes[0], args.report, args.force, lambda s: print(s, file=out))
+    except ReportError as e:
+        raise UsageError(str(e)) from None
+    counts = ", ".join(f"{res.count(s)} {s.value}" for s in PageState if res.count(s))
+    print(f"{res.index}: {len(res.states)} episode(s) ({counts or 'none found'})", file=out)
+    return 0
+
+
 def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     """Do what the arguments say; returns the exit code."""
     if args.summary is not None:
@@ -276,6 +316,18 @@ def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
         return 0
     if not args.episodes:
         raise UsageError("name episode files (FILE.mcap ...) or --summary DIR")
+    if args.report is not None:
+        return _report(args, out)
+    if not args.web and (args.port is not None or args.bind != LOOPBACK):
+        raise UsageError("--port and --bind go with --web (the served web viewer)")
+    if args.port is not None and not 0 < args.port < 65536:
+        raise UsageError(f"--port {args.port}: give a TCP port, 1 to 65535")
+    for p in args.episodes:
+        if p.is_dir():
+            raise UsageError(
+                f"{p}: is a folder; name its episode files (FILE.mcap), list them with "
+                f"--summary {p} or write their QA pages with {p} --report OUT"
+            )
     episodes = [open_episode(p) for p in args.episodes]
     if args.save is not None:
         _save(episodes, args.save, out, force=args.force)

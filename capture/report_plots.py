@@ -1,0 +1,209 @@
+"""The plots of an episode's QA page, drawn with matplotlib (Agg, no display) to PNG.
+
+Each function draws one figure from `EpisodeData` into a file and returns its name. Long
+series are thinned to a few thousand points: a page plot is ~900 px wide.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from uvta.archive.topics import DIAGNOSTICS
+from uvta.capture.report_data import EpisodeData
+from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_NAMES
+from uvta.training.score import MILESTONES
+
+DPI = 80
+_MAX_POINTS = 3000
+RATE_BIN_S = 0.5
+
+
+def _save(fig: Figure, out: Path) -> str:
+    FigureCanvasAgg(fig)
+    fig.savefig(out, dpi=DPI)
+    return out.name
+
+
+def _thin(n: int) -> slice:
+    return slice(None, None, max(1, n // _MAX_POINTS))
+
+
+def _empty(ax, what: str) -> None:
+    ax.text(0.5, 0.5, what, ha="center", va="center", transform=ax.transAxes, color="grey")
+
+
+def _span(data: EpisodeData) -> float:
+    ends = [float(t[-1]) for t in data.capture_s.values() if t.size]
+    return max(ends, default=1.0)
+
+
+def rates(data: EpisodeData, out: Path) -> str:
+    """Samples per second of every stream, in 0.5 s bins of capture time."""
+    fig = Figure(figsize=(11, 3.6))
+    ax = fig.add_subplot()
+    edges = np.arange(0.0, _span(data) + RATE_BIN_S, RATE_BIN_S)
+    if edges.size < 2:
+        edges = np.array([0.0, RATE_BIN_S])
+    for topic, t in data.capture_s.items():
+        counts, _ = np.histogram(t, edges)
+        ax.step(edges[:-1], counts / RATE_BIN_S, where="post", label=topic, lw=1.2)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set(xlabel="capture time (s from start)", ylabel="Hz", title="stream rates")
+    ax.legend(fontsize=7, ncol=3, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def timeline(data: EpisodeData, out: Path) -> str:
+    """Per stream: where samples arrived (grey), fault windows (red) and drops (marks)."""
+    lanes = list(data.capture_s)
+    for name in [*data.devices, *(f.stream for f in data.faults)]:
+        if name not in lanes:
+            lanes.append(name)
+    fig = Figure(figsize=(11, 0.9 + 0.32 * max(1, len(lanes))))
+    ax = fig.add_subplot()
+    for i, topic in enumerate(lanes):
+        t = data.capture_s.get(topic)
+        if t is not None and t.size:
+            cut = np.flatnonzero(np.diff(t) > 0.25) + 1  # a hole longer than a silence window
+            bars = [(float(a[0]), max(float(a[-1] - a[0]), 0.01)) for a in np.split(t, cut)]
+            ax.broken_barh(bars, (i - 0.15, 0.3), color="0.75")
+    for f in data.faults:
+        i = lanes.index(f.stream)
+        ax.broken_barh(
+            [(f.start_s, max(f.end_s - f.start_s, 0.02))],
+            (i - 0.35, 0.7),
+            color="tab:red" if f.kind != "device" else "tab:orange",
+            alpha=0.8,
+        )
+        if f.lost:
+            ax.text(f.end_s, i + 0.38, f"{f.lost} lost", fontsize=7, color="tab:red")
+    for name, s in data.devices.items():
+        d = np.diff(np.asarray(s.dropped, float), prepend=s.dropped[0] if s.dropped else 0)
+        hit = np.flatnonzero(d > 0)
+        if hit.size:
+            i = lanes.index(name)
+            ax.scatter(
+                np.asarray(s.t)[hit],
+                np.full(hit.size, i),
+                marker="v",
+                s=18 + 4 * np.sqrt(d[hit]),
+                color="black",
+                zorder=3,
+            )
+    ax.set_yticks(range(len(lanes)), lanes, fontsize=7)
+    ax.set_ylim(-0.7, len(lanes) - 0.3)
+    ax.set_xlim(0, _span(data))
+    ax.invert_yaxis()
+    title = "samples (grey), fault windows (red: data lost, orange: device), drops (triangles)"
+    ax.set(xlabel="capture time (s from start)", title=title)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def clock(data: EpisodeData, out: Path) -> str:
+    """Per stream, arrival minus estimated capture time (the clock fit's residual), and each
+    device's fitted skew from /diagnostics."""
+    fig = Figure(figsize=(11, 5.2))
+    ax, sk = fig.subplots(2, 1, sharex=True, height_ratios=[2.2, 1])
+    top = 1.0
+    for topic, r in data.residual_ms.items():
+        if topic == DIAGNOSTICS:  # stamped on arrival: no clock of its own
+            continue
+        t = data.capture_s[topic]
+        k = _thin(t.size)
+        ax.plot(t[k], r[k], ".", ms=2, label=topic)
+        if r.size:
+            top = max(top, float(np.percentile(r, 99.5)))
+    ax.set_ylim(
+        min(
+            0.0,
+            *(float(r.min()) for k, r in data.residual_ms.items() if r.size and k != DIAGNOSTICS),
+        ),
+        top * 1.3,
+    )
+    ax.set(ylabel="arrival - capture (ms)", title="clock fit: residual per stream")
+    ax.legend(fontsize=7, ncol=3, markerscale=4, loc="upper right")
+    ax.grid(alpha=0.3)
+    drawn = False
+    for name, s in data.devices.items():
+        if any(s.skew_ppm):
+            sk.plot(s.t, s.skew_ppm, lw=1.2, label=name)
+            drawn = True
+    if drawn:
+        sk.legend(fontsize=7, ncol=4)
+    else:
+        _empty(sk, "no device clock fit in /diagnostics")
+    sk.set(xlabel="capture time (s from start)", ylabel="skew (ppm)")
+    sk.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def touch(data: EpisodeData, out: Path) -> str:
+    """Touch per finger over time."""
+    fig = Figure(figsize=(11, 3.2))
+    ax = fig.add_subplot()
+    if data.touch.size:
+        k = _thin(data.touch_t.size)
+        for i, finger in enumerate(FINGERS):
+            ax.plot(data.touch_t[k], data.touch[k, i], lw=1, label=finger)
+        ax.legend(fontsize=8, ncol=5)
+    else:
+        _empty(ax, "no touch stream in this episode")
+    ax.set(xlabel="capture time (s from start)", ylabel=data.touch_unit, title="touch per finger")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def joints(data: EpisodeData, out: Path) -> str:
+    """The 22 joint angles over time, one panel per finger."""
+    fig = Figure(figsize=(11, 7))
+    axes = fig.subplots(len(FINGERS), 1, sharex=True)
+    k = _thin(data.joints_t.size)
+    for ax, finger, idx in zip(axes, FINGERS, FINGER_JOINTS, strict=True):
+        if data.joints.size:
+            for j in idx:
+                ax.plot(
+                    data.joints_t[k],
+                    np.degrees(data.joints[k, j]),
+                    lw=1,
+                    label=JOINT_NAMES[j].split("_", 1)[1],
+                )
+            ax.legend(fontsize=6, loc="upper right", ncol=len(idx))
+        else:
+            _empty(ax, "no joint stream")
+        ax.set_ylabel(f"{finger} (deg)", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"joints: {data.joints_source}")
+    axes[-1].set_xlabel("capture time (s from start)")
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def milestones(data: EpisodeData, task: str, out: Path) -> str:
+    """The task's milestones in order, those reached filled, with the episode's score."""
+    assert data.milestones is not None
+    kind, achieved, score = data.milestones
+    keys = list(MILESTONES.get(task, {m: 0 for m in achieved}))
+    fig = Figure(figsize=(11, 1.1 + 0.35 * len(keys)))
+    ax = fig.add_subplot()
+    worth = MILESTONES.get(task, {})
+    for i, key in enumerate(keys):
+        hit = key in achieved
+        ax.barh(i, float(worth.get(key, 1)), color="tab:green" if hit else "0.85")
+        ax.text(0.01, i, f"{key}: {'reached' if hit else 'not reached'}", va="center", fontsize=9)
+    ax.set_yticks([])
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.05)
+    shown = "-" if score is None else f"{score:g}"
+    ax.set(xlabel="milestone score", title=f"{kind} milestones (score {shown})")
+    fig.tight_layout()
+    return _save(fig, out)
