@@ -88,6 +88,19 @@ def build_parser() -> argparse.ArgumentParser:
         "(the URL is printed)",
     )
     p.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="with --live and no display: the address the served viewer listens on "
+        "(127.0.0.1); any other is reachable by others, and the viewer has no authentication",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        metavar="N",
+        help="with --live and no display: the web viewer's port (9090, or a free one)",
+    )
+    p.add_argument(
         "--live-url",
         metavar="URL",
         help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
@@ -104,6 +117,10 @@ def _check_args(args: argparse.Namespace) -> None:
         )
     if not args.sim and args.rig is None:
         raise UsageError("say where to record from: --sim (simulated rig) or --rig FILE.toml")
+    if not args.live and (args.bind != "127.0.0.1" or args.port is not None):
+        raise UsageError("--bind and --port go with --live (the served web viewer)")
+    if args.port is not None and not 0 < args.port < 65536:
+        raise UsageError(f"--port {args.port}: give a TCP port, 1 to 65535")
     if args.robot and not args.sim:
         raise UsageError("--robot writes simulated robot episodes: use it with --sim")
     if args.episodes is not None and args.episodes < 1:
@@ -283,8 +300,9 @@ def run(args: argparse.Namespace) -> int:
     if args.live or args.live_url:
         try:
             live = open_live(
-                args.live_url, builder_for(calibration), session.devices, retarget=_live_retarget()
-            )
+                args.live_url, builder_for(calibration), session.devices,
+                retarget=_live_retarget(), bind=args.bind, port=args.port,
+            )  # fmt: skip
         except BaseException:
             session.close()
             raise

@@ -38,6 +38,7 @@ from uvta.capture.rerun_log import (
     blueprint,
 )
 from uvta.capture.viewer import (
+    LOOPBACK,
     ViewerError,
     ViewerServer,
     check_viewer_url,
@@ -295,6 +296,8 @@ def open_live(
     retarget: Retarget | None = None,
     config: LiveConfig | None = None,
     out: TextIO = sys.stderr,
+    bind: str = LOOPBACK,
+    port: int | None = None,
 ) -> LiveView:
     """A started live view: to `url`, else a local viewer with a display, else served."""
     if url:
@@ -317,16 +320,20 @@ def open_live(
         url = spawn_viewer(rec, bp)
         print("live view: streaming to a local Rerun viewer", file=out)
     else:
-        server = ViewerServer()
+        server = ViewerServer(web_port=port or 9090, bind=bind, exact_port=port is not None)
         closers.append(server.close)
         url = server.grpc_url
         connect_viewer(rec, url, bp)
-        print(
-            f"live view: open {server.web_url} in a browser "
-            f"(served on 127.0.0.1 only; from another machine: ssh -L "
-            f"{server.web_port}:127.0.0.1:{server.web_port} -L "
-            f"{server.grpc_port}:127.0.0.1:{server.grpc_port} HOST)",
-            file=out,
-        )
+        if server.no_auth_line():
+            print(f"live view: open {server.web_url} in a browser; {server.no_auth_line()}",
+                  file=out)  # fmt: skip
+        else:
+            print(
+                f"live view: open {server.web_url} in a browser "
+                f"(served on 127.0.0.1 only; from another machine: ssh -L "
+                f"{server.web_port}:127.0.0.1:{server.web_port} -L "
+                f"{server.grpc_port}:127.0.0.1:{server.grpc_port} HOST)",
+                file=out,
+            )
     view = LiveView(rec, builder, devices, config, retarget, closers, viewer_url=url, layout=bp)
     return view.start()

@@ -9,11 +9,15 @@ A page already written is kept (re-running adds new episodes) unless `force` is 
 
 from __future__ import annotations
 
+import contextlib
 import html
 import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import partial
+from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -198,35 +202,53 @@ def _check_out(out: Path, force: bool) -> None:
         ) from None
 
 
+def _episode(path: Path, root: Path, out: Path, force: bool) -> tuple[PageState, str, str]:
+    """One episode's page (unless kept) and index row: (state, row, what to say)."""
+    rel = path.relative_to(root) if path != root else Path(path.name)
+    page = out / "episodes" / rel.with_suffix(".html")
+    link: str | None = f"episodes/{rel.with_suffix('.html').as_posix()}"
+    try:
+        ep: Episode | None = open_episode(path)
+    except ArchiveError:
+        ep, state, link = None, PageState.UNREADABLE, None
+    else:
+        if page.exists() and not force:
+            state = PageState.KEPT
+        else:
+            page.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                write_episode_page(ep, page, "../" * len(rel.parts))
+                state = PageState.WRITTEN
+            except ArchiveError:
+                state, link = PageState.DAMAGED, None
+    said = f"{path}: {state.value}" + (f" -> {page}" if link else "")
+    return state, _row(path, root, link, state, ep), said
+
+
 def write_report(
-    root: Path, out: Path, force: bool = False, say: Callable[[str], None] = lambda _: None
+    root: Path,
+    out: Path,
+    force: bool = False,
+    say: Callable[[str], None] = lambda _: None,
+    workers: int | None = None,
 ) -> ReportResult:
-    """Pages for every episode under `root` not yet in `out` (all with `force`), and the index."""
+    """Pages for every episode under `root` not yet in `out` (all with `force`), and the index;
+    episodes are drawn `workers` at a time (default: one per core)."""
     _check_out(out, force)
     result = ReportResult(out / "index.html")
+    paths = find_episodes(root)
+    workers = min(workers or os.cpu_count() or 1, len(paths))
     rows = []
-    for path in find_episodes(root):
-        rel = path.relative_to(root) if path != root else Path(path.name)
-        page = out / "episodes" / rel.with_suffix(".html")
-        up = "../" * len(rel.parts)
-        link: str | None = f"episodes/{rel.with_suffix('.html').as_posix()}"
-        try:
-            ep: Episode | None = open_episode(path)
-        except ArchiveError:
-            ep, state, link = None, PageState.UNREADABLE, None
+    with contextlib.ExitStack() as stack:
+        if workers > 1:  # forked: matplotlib and the reader are already imported
+            pool = stack.enter_context(ProcessPoolExecutor(workers, get_context("fork")))
+            done = pool.map(partial(_episode, root=root, out=out, force=force), paths)
         else:
-            if page.exists() and not force:
-                state = PageState.KEPT
-            else:
-                page.parent.mkdir(parents=True, exist_ok=True)
-                try:
-                    write_episode_page(ep, page, up)
-                    state = PageState.WRITTEN
-                except ArchiveError:
-                    state, link = PageState.DAMAGED, None
-        result.states[path] = state
-        say(f"{path}: {state.value}" + (f" -> {page}" if link else ""))
-        rows.append(_row(path, root, link, state, ep))
+            done = map(partial(_episode, root=root, out=out, force=force), paths)
+        for path, (state, row, said) in zip(paths, done, strict=True):
+            result.states[path] = state
+            rows.append(row)
+            say(said)
     head = "".join(f"<th>{_e(c)}</th>" for c in _COLUMNS)
     body = (
         f"<p>{len(rows)} episode(s) under {_e(root)}; click a column to sort. "

@@ -6,15 +6,20 @@ series are thinned to a few thousand points: a page plot is ~900 px wide.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from uvta.archive.topics import DIAGNOSTICS
 from uvta.capture.report_data import EpisodeData
-from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_NAMES
+from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
 from uvta.training.score import MILESTONES
 
 DPI = 80
@@ -22,9 +27,33 @@ _MAX_POINTS = 3000
 RATE_BIN_S = 0.5
 
 
+def _plot(draw: Callable[..., str]) -> Callable[..., str]:
+    """Draw with titles at a fixed height: placing them automatically measures every axis
+    decoration, a third of the drawing time."""
+
+    @functools.wraps(draw)
+    def wrapped(*args: Any) -> str:
+        with matplotlib.rc_context({"axes.titley": 1.0}):
+            return draw(*args)
+
+    return wrapped
+
+
+def _layout(fig: Figure, left_in: float = 0.8, hspace: float = 0.25, right_in: float = 0.2) -> None:
+    """Fixed margins in inches: matplotlib's tight layout costs a whole extra draw."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(
+        left=left_in / w, right=1 - right_in / w, bottom=0.55 / h, top=1 - 0.35 / h, hspace=hspace
+    )
+
+
 def _save(fig: Figure, out: Path) -> str:
+    for ax in fig.axes:  # fewer ticks: each costs a few ms to lay out
+        for axis in (ax.xaxis, ax.yaxis):
+            if isinstance(axis.get_major_locator(), MaxNLocator):
+                axis.get_major_locator().set_params(nbins=6)
     FigureCanvasAgg(fig)
-    fig.savefig(out, dpi=DPI)
+    fig.savefig(out, dpi=DPI, pil_kwargs={"compress_level": 1})
     return out.name
 
 
@@ -41,6 +70,7 @@ def _span(data: EpisodeData) -> float:
     return max(ends, default=1.0)
 
 
+@_plot
 def rates(data: EpisodeData, out: Path) -> str:
     """Samples per second of every stream, in 0.5 s bins of capture time."""
     fig = Figure(figsize=(11, 3.6))
@@ -55,10 +85,11 @@ def rates(data: EpisodeData, out: Path) -> str:
     ax.set(xlabel="capture time (s from start)", ylabel="Hz", title="stream rates")
     ax.legend(fontsize=7, ncol=3, loc="lower right")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _layout(fig)
     return _save(fig, out)
 
 
+@_plot
 def timeline(data: EpisodeData, out: Path) -> str:
     """Per stream: where samples arrived (grey), fault windows (red) and drops (marks)."""
     lanes = list(data.capture_s)
@@ -103,10 +134,11 @@ def timeline(data: EpisodeData, out: Path) -> str:
     title = "samples (grey), fault windows (red: data lost, orange: device), drops (triangles)"
     ax.set(xlabel="capture time (s from start)", title=title)
     ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
+    _layout(fig, left_in=1.9)
     return _save(fig, out)
 
 
+@_plot
 def clock(data: EpisodeData, out: Path) -> str:
     """Per stream, arrival minus estimated capture time (the clock fit's residual), and each
     device's fitted skew from /diagnostics."""
@@ -137,15 +169,16 @@ def clock(data: EpisodeData, out: Path) -> str:
             sk.plot(s.t, s.skew_ppm, lw=1.2, label=name)
             drawn = True
     if drawn:
-        sk.legend(fontsize=7, ncol=4)
+        sk.legend(fontsize=7, ncol=4, loc="upper right")
     else:
         _empty(sk, "no device clock fit in /diagnostics")
     sk.set(xlabel="capture time (s from start)", ylabel="skew (ppm)")
     sk.grid(alpha=0.3)
-    fig.tight_layout()
+    _layout(fig, hspace=0.12)
     return _save(fig, out)
 
 
+@_plot
 def touch(data: EpisodeData, out: Path) -> str:
     """Touch per finger over time."""
     fig = Figure(figsize=(11, 3.2))
@@ -154,40 +187,48 @@ def touch(data: EpisodeData, out: Path) -> str:
         k = _thin(data.touch_t.size)
         for i, finger in enumerate(FINGERS):
             ax.plot(data.touch_t[k], data.touch[k, i], lw=1, label=finger)
-        ax.legend(fontsize=8, ncol=5)
+        ax.legend(fontsize=8, ncol=5, loc="upper right")
     else:
         _empty(ax, "no touch stream in this episode")
     ax.set(xlabel="capture time (s from start)", ylabel=data.touch_unit, title="touch per finger")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _layout(fig)
     return _save(fig, out)
 
 
+@_plot
 def joints(data: EpisodeData, out: Path) -> str:
-    """The 22 joint angles over time, one panel per finger."""
-    fig = Figure(figsize=(11, 7))
-    axes = fig.subplots(len(FINGERS), 1, sharex=True)
-    k = _thin(data.joints_t.size)
-    for ax, finger, idx in zip(axes, FINGERS, FINGER_JOINTS, strict=True):
-        if data.joints.size:
-            for j in idx:
-                ax.plot(
-                    data.joints_t[k],
-                    np.degrees(data.joints[k, j]),
-                    lw=1,
-                    label=JOINT_NAMES[j].split("_", 1)[1],
-                )
-            ax.legend(fontsize=6, loc="upper right", ncol=len(idx))
-        else:
-            _empty(ax, "no joint stream")
-        ax.set_ylabel(f"{finger} (deg)", fontsize=8)
-        ax.grid(alpha=0.3)
-    axes[0].set_title(f"joints: {data.joints_source}")
-    axes[-1].set_xlabel("capture time (s from start)")
-    fig.tight_layout()
+    """The 22 joint angles over time: one row each, coloured by where the angle lies in the
+    joint's range (a heat map shows 22 joints at a glance, and one axes draws fast)."""
+    fig = Figure(figsize=(11, 5.2))
+    ax = fig.add_subplot()
+    if data.joints.size:
+        share = (data.joints - JOINT_LOWER) / (JOINT_UPPER - JOINT_LOWER)
+        t = data.joints_t
+        step = max(1, t.size // 1000)  # columns: ~1000 across the page
+        im = ax.imshow(
+            share[::step].T,
+            aspect="auto",
+            cmap="viridis",
+            vmin=0,
+            vmax=1,
+            interpolation="nearest",
+            extent=(float(t[0]), float(t[-1]), 21.5, -0.5),
+        )
+        cbar = fig.colorbar(im, ax=ax, pad=0.01, fraction=0.03)
+        cbar.set_label("share of the joint's range", fontsize=8)
+        for edge in np.cumsum([len(j) for j in FINGER_JOINTS])[:-1]:
+            ax.axhline(edge - 0.5, color="white", lw=1.5)
+    else:
+        _empty(ax, "no joint stream")
+    ax.set_yticks(range(len(JOINT_NAMES)), JOINT_NAMES, fontsize=7)
+    ax.set_xlabel("capture time (s from start)")
+    ax.set_title(f"joints: {data.joints_source} (lower limit 0, upper limit 1)")
+    _layout(fig, left_in=1.3, right_in=0.55)
     return _save(fig, out)
 
 
+@_plot
 def milestones(data: EpisodeData, task: str, out: Path) -> str:
     """The task's milestones in order, those reached filled, with the episode's score."""
     assert data.milestones is not None
@@ -205,5 +246,5 @@ def milestones(data: EpisodeData, task: str, out: Path) -> str:
     ax.set_xlim(0, 1.05)
     shown = "-" if score is None else f"{score:g}"
     ax.set(xlabel="milestone score", title=f"{kind} milestones (score {shown})")
-    fig.tight_layout()
+    _layout(fig, left_in=0.3)
     return _save(fig, out)

@@ -1,4 +1,5 @@
-"""Rerun viewers: a local native one, a server on 127.0.0.1 (gRPC + web viewer), or any by URL.
+"""Rerun viewers: a local native one, a server on 127.0.0.1 (gRPC + web viewer; another
+address only when named), or any by URL.
 
 The SDK's own `serve_grpc` and `serve_web_viewer` listen on every interface; the viewer
 binary that ships with rerun-sdk takes `--bind`, so serving runs it as a child process, which
@@ -86,29 +87,63 @@ def connect_viewer(rec: rr.RecordingStream, url: str, bp: rrb.Blueprint) -> None
     rec.send_blueprint(bp)
 
 
-def _free_port(preferred: int) -> int:
-    for port in (preferred, 0):
-        with socket.socket() as s:
+LOOPBACK = "127.0.0.1"
+NO_AUTH = (
+    "the viewer has no authentication: anyone who can reach {addr} sees the data; "
+    "SSH port forwarding to a loopback viewer is the safe way in from another machine"
+)
+
+
+def _free_port(preferred: int, bind: str = LOOPBACK, exact: bool = False) -> int:
+    for port in (preferred,) if exact else (preferred, 0):
+        with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET) as s:
             try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
+                s.bind((bind, port))
+            except OSError as e:
+                if exact:
+                    raise ViewerError(
+                        f"--port {port}: cannot listen on {bind}:{port} ({e.strerror}); "
+                        "choose another port"
+                    ) from None
                 continue
             return s.getsockname()[1]
-    raise ViewerError("no free TCP port on 127.0.0.1; close other viewers")
+    raise ViewerError(f"no free TCP port on {bind}; close other viewers")
+
+
+def _reach_host(bind: str) -> str:
+    """The host a browser names to reach a server bound to `bind`."""
+    if bind in ("0.0.0.0", "::", ""):
+        return socket.gethostname()
+    return f"[{bind}]" if ":" in bind else bind
 
 
 class ViewerServer:
-    """A Rerun gRPC server and web viewer on 127.0.0.1 only, in a child process."""
+    """A Rerun gRPC server and web viewer, in a child process, on 127.0.0.1 only unless
+    another address is named (`bind`: the viewer has no authentication)."""
 
-    def __init__(self, grpc_port: int = 9876, web_port: int = 9090, memory: str = "2GiB") -> None:
-        self.grpc_port = _free_port(grpc_port)
-        self.web_port = _free_port(web_port if web_port != self.grpc_port else 0)
+    def __init__(
+        self,
+        grpc_port: int = 9876,
+        web_port: int = 9090,
+        memory: str = "2GiB",
+        bind: str = LOOPBACK,
+        exact_port: bool = False,
+    ) -> None:
+        try:
+            socket.getaddrinfo(bind, None)
+        except OSError:
+            raise ViewerError(f"--bind {bind}: not an address; give an IP address of this "
+                              f"machine, e.g. {LOOPBACK}") from None  # fmt: skip
+        self.bind = bind
+        self.host = _reach_host(bind)
+        self.web_port = _free_port(web_port, bind, exact_port)
+        self.grpc_port = _free_port(grpc_port if grpc_port != self.web_port else 0, bind)
         # The SDK's own serve_grpc/serve_web_viewer listen on every interface; the viewer
         # binary takes --bind, and a child process keeps the buffering out of the recorder.
         cmd = [
             rerun_binary(),
             "--serve-web",
-            "--bind", "127.0.0.1",
+            "--bind", bind,
             "--port", str(self.grpc_port),
             "--web-viewer-port", str(self.web_port),
             "--server-memory-limit", memory,
@@ -123,12 +158,23 @@ class ViewerServer:
     @property
     def grpc_url(self) -> str:
         """Where an SDK or a native viewer connects."""
-        return f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
+        return f"rerun+http://{self._local}:{self.grpc_port}/proxy"
+
+    @property
+    def _local(self) -> str:  # where this process reaches the server
+        return LOOPBACK if self.bind in ("0.0.0.0", "::", "") else self.host
 
     @property
     def web_url(self) -> str:
         """The web viewer page, already pointed at the gRPC server."""
-        return f"http://127.0.0.1:{self.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{self.grpc_port}%2Fproxy"
+        grpc = urllib.parse.quote(f"rerun+http://{self.host}:{self.grpc_port}/proxy", safe="")
+        return f"http://{self.host}:{self.web_port}/?url={grpc}"
+
+    def no_auth_line(self) -> str:
+        """One line for the user when the server listens beyond loopback, else ""."""
+        if self.bind == LOOPBACK:
+            return ""
+        return NO_AUTH.format(addr=f"{self.bind} ports {self.web_port} and {self.grpc_port}")
 
     def _wait_listening(self, port: int, timeout_s: float = 15.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -138,13 +184,14 @@ class ViewerServer:
                 err = self._log.read().decode(errors="replace")
                 last = err.strip().splitlines()[-1:] or ["no output"]
                 raise ViewerError(f"rerun viewer server exited ({last[0]}); check rerun-sdk")
-            with socket.socket() as s:
-                s.settimeout(0.2)
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    return
+            with (
+                contextlib.suppress(OSError),
+                socket.create_connection((self._local.strip("[]"), port), timeout=0.2),
+            ):
+                return
             time.sleep(0.05)
         self.close()
-        raise ViewerError(f"rerun viewer server did not listen on 127.0.0.1:{port} in time")
+        raise ViewerError(f"rerun viewer server did not listen on {self.bind}:{port} in time")
 
     def close(self) -> None:
         """Stop the server (viewers lose the data it buffered); safe twice."""
