@@ -34,7 +34,10 @@ def record_human(root: Path, seconds: float = 2.5) -> Path:
         "--out",
         str(root),
     ]
-    done = subprocess.run(cmd, env=NO_DISPLAY, capture_output=True, text=True, timeout=180)
+    for _ in range(2):  # a starved machine can keep an emulator from starting in time: again
+        done = subprocess.run(cmd, env=NO_DISPLAY, capture_output=True, text=True, timeout=180)
+        if done.returncode == 0 or "no data within" not in done.stderr:
+            break
     assert done.returncode == 0, done.stderr
     (path,) = root.rglob("*.mcap")
     return path

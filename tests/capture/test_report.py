@@ -3,6 +3,7 @@ checked against the episode files as the mcap library itself reads them."""
 
 from __future__ import annotations
 
+import io
 import re
 import shutil
 from html.parser import HTMLParser
@@ -14,10 +15,12 @@ import pytest
 from mcap.reader import make_reader
 
 from uvta.archive.reader import open_episode
-from uvta.archive.topics import CAMERA_IMAGE, FSR
+from uvta.archive.topics import CAMERA_IMAGE
 from uvta.capture import review
 
+pytestmark = pytest.mark.timeout(600)  # the archive is recorded in real time on a shared machine
 PLOTS = ("rates", "timeline", "clock", "touch", "joints")
+_NAMES: dict[str, str] = {}  # episode file stem -> its name in the archive fixture
 
 
 class _Page(HTMLParser):
@@ -95,7 +98,10 @@ def test_index_lists_every_episode_with_its_numbers(
         for cid, ch in s.channels.items():
             counts[ch.topic] = counts.get(ch.topic, 0) + s.statistics.channel_message_counts[cid]
         if name == "human":
-            assert f"fsr {counts[FSR]}" in row[5], row[5]
+            for key, n in ep.summary.items():  # what the recorder counted per stream
+                if key.startswith("samples."):
+                    assert f"{key[8:]} {n}" in row[5], row[5]
+            assert row[7] == ep.summary["faults.count"]
             assert row[11] == ep.calibration["calibration_id"]
         else:
             assert f"{CAMERA_IMAGE} {counts[CAMERA_IMAGE]}" in row[5], row[5]
@@ -106,6 +112,7 @@ def test_index_lists_every_episode_with_its_numbers(
 
 
 def test_each_page_has_every_plot(report: Path, report_archive: dict[str, Path]) -> None:
+    _NAMES.update({p.stem: k for k, p in report_archive.items()})
     index = _Page((report / "index.html").read_text())
     for link in (x for x in index.links if x.startswith("episodes/")):
         page_path = report / link
@@ -117,7 +124,8 @@ def test_each_page_has_every_plot(report: Path, report_archive: dict[str, Path])
             img = _picture(page_path.parent / page.images[plot])
             assert img.shape[1] >= 600 and img.std() > 10, (link, plot)
         thumbs = [src for key, src in page.images.items() if "thumb" in src]
-        assert len(thumbs) == 8, link
+        frames = open_episode(report_archive[_NAMES[Path(link).stem]]).topics()[CAMERA_IMAGE]
+        assert len(thumbs) == min(8, frames.count) and thumbs, link
         for src in thumbs:
             assert _picture(page_path.parent / src).std() > 3
         assert "milestones" in page.images or not robot
@@ -131,7 +139,7 @@ def test_touch_and_joints_plots_differ_between_episodes(report: Path) -> None:
 
 
 def test_a_rerun_adds_new_episodes_and_keeps_pages(
-    report_archive: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    report_archive: dict[str, Path], tmp_path: Path
 ) -> None:
     root = tmp_path / "archive"
     shutil.copytree(report_archive["root"] / "liquid_transfer", root / "liquid_transfer")
@@ -141,9 +149,9 @@ def test_a_rerun_adds_new_episodes_and_keeps_pages(
     demo.write_text(demo.read_text() + "<!-- looked at -->")
     before = demo.stat().st_mtime_ns
     shutil.copy(report_archive["robot"], root / "liquid_transfer" / "20261218" / "demo2.mcap")
-    capsys.readouterr()
-    assert review.main([str(root), "--report", str(out)]) == 0
-    said = capsys.readouterr().out
+    buf = io.StringIO()
+    assert review.run(review.build_parser().parse_args([str(root), "--report", str(out)]), buf) == 0
+    said = buf.getvalue()
     assert "3 episode(s) (1 written, 2 kept)" in said, said
     assert demo.stat().st_mtime_ns == before and "looked at" in demo.read_text()
     assert (demo.parent / "demo2.html").is_file()
