@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from uvta.calibration import report
 from uvta.calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.devices import exo_command, fsr_command
@@ -31,6 +32,7 @@ from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsic
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
+_REPORT_HELP = "also write an HTML report (coverage, per-view errors, residuals, rejections)"
 
 
 def _board_args(p: argparse.ArgumentParser, patterns: bool = False) -> None:
@@ -138,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--image-size", metavar="WxH", help="image size, when the file lacks it")
     s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    s.add_argument("--report", type=Path, metavar="FILE.html", help=_REPORT_HELP)
     s.add_argument(
         "--max-rms",
         type=float,
@@ -173,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _board_args(s)
     s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    s.add_argument("--report", type=Path, metavar="FILE.html", help=_REPORT_HELP)
     s.add_argument("--max-views", type=int, default=80, help="views used at most (80)")
     s.add_argument("--max-gap", type=float, default=0.05, help="tracker gap allowed, s (0.05)")
     s.add_argument("--max-speed", type=float, default=0.05, help="wrist speed allowed, m/s (0.05)")
@@ -265,6 +269,8 @@ def _intrinsics(args: argparse.Namespace) -> int:
     detector = _detector(args)
     res, input_id = run_intrinsics(detector, args.images, args.episode, cfg, args.max_views, points)
     _print_intrinsics(res)
+    if args.report is not None:
+        report.intrinsics_report(res, args.report, input_id, args.force)
     for w in res.warnings:
         print(f"WARNING: {w}", file=sys.stderr)
     max_rms = args.max_rms if args.max_rms is not None else default_max_rms(res.image_size)
@@ -287,6 +293,8 @@ def _extrinsics(args: argparse.Namespace) -> int:
     run = run_extrinsics(
         _detector(args), args.episode, K, D, size, pairing, HandEyeConfig(), args.max_views
     )
+    if args.report is not None:
+        report.extrinsics_report(run, size, args.report, args.force)
     res = run.result
     d = res.to_dict()
     print(

@@ -90,6 +90,8 @@ class HandEyeResult:
     rejected: list[dict[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     board_scale: float = 1.0  # tracker metres per board metre (1 when --square is right)
+    # per used view: its corners (N, 2) px and their reprojection errors (N, 2) px (report)
+    corners: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
@@ -306,10 +308,12 @@ def solve_hand_eye(
         views = [v for v, e in zip(views, mm, strict=True) if e <= limit]
         X, Z = _refine(views, *_robot_world(views, ROBOT_WORLD_METHODS["shah"]), K, D, sigma)
     mm, deg = _residuals(views, X, Z)
-    reproj = [float(np.sqrt(np.mean(np.sum(r**2, 1)))) for r in _reprojection(views, X, Z, K, D)]
+    errors = _reprojection(views, X, Z, K, D)
+    reproj = [float(np.sqrt(np.mean(np.sum(r**2, 1)))) for r in errors]
     result = HandEyeResult(
         X, Z, mm, deg, np.array(reproj), [v.name for v in views], rejected=rejected
     )
+    result.corners = [(v.image_points, r) for v, r in zip(views, errors, strict=True)]
     checks = {
         f"calibrateRobotWorldHandEye/{k}": _robot_world(views, m)[0]
         for k, m in ROBOT_WORLD_METHODS.items()

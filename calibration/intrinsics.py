@@ -75,6 +75,9 @@ class IntrinsicsResult:
     corners_dropped: int = 0
     held_out: HeldOut | None = None
     opencv: dict[str, Any] = field(default_factory=dict)
+    # per used view: its corners (N, 2) px, their residuals (N, 2) px and inlier flags (N,),
+    # for the report's coverage and residual plots (not part of the JSON document)
+    corners: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
 
     @property
     def views_used(self) -> int:
@@ -216,6 +219,9 @@ def calibrate(
         robust_rms_px=fit.robust_rms_px, robust_sigma_px=fit.sigma_px,
         corners_dropped=int((~fit.inliers).sum()), held_out=held, opencv=found.opencv,
     )  # fmt: skip
+    b = bundle.Bundle.of([v.object_points for v in views], [v.image_points for v in views])
+    res = np.split(bundle.residuals(b, fit.state), np.cumsum(counts)[:-1])
+    result.corners = [(v.image_points, r, k) for v, r, k in zip(views, res, kept, strict=True)]
     warn = coverage_warning(grid, _visible_cells(K, D, size), cfg.min_cell_share)
     if warn:
         result.warnings.append(warn)
