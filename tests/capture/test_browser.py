@@ -22,10 +22,13 @@ import pytest
 from uvta.capture import review
 
 CHROMIUM, DRIVER = shutil.which("chromium"), shutil.which("chromedriver")
-pytestmark = pytest.mark.skipif(
-    not (CHROMIUM and DRIVER),
-    reason="headless Chromium is not installed (apt-get install chromium chromium-driver)",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        not (CHROMIUM and DRIVER),
+        reason="headless Chromium is not installed (apt-get install chromium chromium-driver)",
+    ),
+    pytest.mark.timeout(900),  # the archive is recorded in real time, the viewer drawn in software
+]
 FLAGS = (
     "--headless",
     "--no-sandbox",
@@ -35,7 +38,7 @@ FLAGS = (
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
-    "--window-size=1400,1000",
+    "--window-size=1280,900",
 )
 
 
@@ -50,7 +53,7 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     for flag in FLAGS:
         opts.add_argument(flag)
     opts.add_argument(f"--user-data-dir={tmp_path_factory.mktemp('chromium-profile')}")
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    opts.set_capability("goog:loggingPrefs", {"browser": "WARNING"})  # Rerun logs much at DEBUG
     driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
     driver.set_page_load_timeout(60)
     yield driver
@@ -153,14 +156,15 @@ def test_the_served_viewer_draws_the_episode(
         assert m, line + (proc.stderr.read() if proc.poll() is not None else "")
         browser.get(m.group(1))
         first = _screenshot(browser, tmp_path / "splash.png")
-        deadline, share = time.monotonic() + 90, 0.0
+        # software rendering on a busy machine: minutes, not seconds
+        deadline, share = time.monotonic() + 300, 0.0
         while time.monotonic() < deadline:
             time.sleep(2)
             img = _screenshot(browser, tmp_path / "viewer.png")
             share = _drawn(img)
             if share > 0.02:
                 break
-        assert share > 0.02, f"only the splash after 90 s ({_drawn(first):.4f} -> {share:.4f})"
+        assert share > 0.02, f"only the splash after 300 s ({_drawn(first):.4f} -> {share:.4f})"
         _not_blank(img)
         assert _errors(browser) == []
         proc.send_signal(signal.SIGTERM)
