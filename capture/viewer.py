@@ -130,7 +130,7 @@ class ViewerServer:
         exact_port: bool = False,
     ) -> None:
         try:
-            socket.getaddrinfo(bind, None)
+            socket.getaddrinfo(bind, None, flags=socket.AI_NUMERICHOST)
         except OSError:
             raise ViewerError(f"--bind {bind}: not an address; give an IP address of this "
                               f"machine, e.g. {LOOPBACK}") from None  # fmt: skip
