@@ -96,7 +96,7 @@ def _row(path: Path, root: Path, link: str | None, state: PageState, ep: Episode
     s = ep.session if ep is not None else {}
     faults = ep.summary.get("faults.count", "-") if ep is not None and ep.summary else "-"
     duration = base["duration"].removesuffix(" s")
-    samples = ", ".join(f"{k} {n}" for k, n in sorted(_samples(ep).items())) if ep else "-"
+    samples = "<br>".join(_e(f"{k} {n}") for k, n in sorted(_samples(ep).items())) if ep else "-"
     name = _e(path.relative_to(root) if path != root else path.name)
     cells = [
         f'<a href="{link}">{name}</a>' if link else name,
@@ -104,18 +104,17 @@ def _row(path: Path, root: Path, link: str | None, state: PageState, ep: Episode
         _e(s.get("start_time", "-")),
         _e(s.get("operator", "-")),
         _e(duration),
-        _e(samples),
+        samples,
         _e(base["drops"]),
         _e(faults),
         f"<b>{_e(flag)}</b>",
-        _e(why),
+        "<br>".join(_e(w) for w in why.split(" | ")),  # one line per problem
         _e(s.get("embodiment", "human") if ep is not None else "-"),
         _e(base["calibration"]),
     ]
     cls = {"DEGRADED": "degraded", "DAMAGED": "damaged", "UNREADABLE": "damaged"}.get(flag, "")
-    tds = "".join(
-        f'<td class="why">{c}</td>' if i == 9 else f"<td>{c}</td>" for i, c in enumerate(cells)
-    )
+    css = {5: ' class="samples"', 9: ' class="why"'}
+    tds = "".join(f"<td{css.get(i, '')}>{c}</td>" for i, c in enumerate(cells))
     return f'<tr class="{cls}">{tds}</tr>'
 
 

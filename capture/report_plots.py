@@ -72,18 +72,23 @@ def _span(data: EpisodeData) -> float:
 
 @_plot
 def rates(data: EpisodeData, out: Path) -> str:
-    """Samples per second of every stream, in 0.5 s bins of capture time."""
+    """Samples per second of every stream, in 0.5 s bins of capture time (log scale: a 1 kHz
+    board and a 30 fps camera on one plot; an empty bin sits at the bottom, at 0.5 Hz)."""
     fig = Figure(figsize=(11, 3.6))
     ax = fig.add_subplot()
-    edges = np.arange(0.0, _span(data) + RATE_BIN_S, RATE_BIN_S)
-    if edges.size < 2:
-        edges = np.array([0.0, RATE_BIN_S])
+    span = max(_span(data), 1e-3)
+    edges = np.append(np.arange(0.0, span, RATE_BIN_S), span)  # the last bin may be short
+    top = 1.0
     for topic, t in data.capture_s.items():
-        counts, _ = np.histogram(t, edges)
-        ax.step(edges[:-1], counts / RATE_BIN_S, where="post", label=topic, lw=1.2)
-    ax.set_yscale("symlog", linthresh=1.0)
+        if topic == DIAGNOSTICS:
+            continue
+        hz = np.histogram(t, edges)[0] / np.diff(edges)
+        top = max(top, float(hz.max()))
+        ax.stairs(np.maximum(hz, 0.5), edges, label=topic, lw=1.2, baseline=None)
+    ax.set_yscale("log")
+    ax.set_ylim(0.4, top * 3)
     ax.set(xlabel="capture time (s from start)", ylabel="Hz", title="stream rates")
-    ax.legend(fontsize=7, ncol=3, loc="lower right")
+    ax.legend(fontsize=7, ncol=4, loc="upper right")
     ax.grid(alpha=0.3)
     _layout(fig)
     return _save(fig, out)
