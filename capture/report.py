@@ -120,7 +120,8 @@ def _row(path: Path, root: Path, link: str | None, state: PageState, ep: Episode
 
 def _thumbnails(data: EpisodeData, folder: Path) -> str:
     figs = []
-    for i, (t, jpeg) in enumerate(data.thumbnails):
+    for i, (t_s, jpeg) in enumerate(data.thumbnails):
+        t = round(t_s, 2) + 0.0  # no "-0.00 s" for a frame captured a hair before the start
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             figs.append(f"<figure>undecodable frame<figcaption>{t:.2f} s</figcaption></figure>")
