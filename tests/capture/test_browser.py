@@ -72,8 +72,21 @@ def _not_blank(img: np.ndarray) -> None:
     assert img.std() > 10 and colours > 50, (img.std(), colours)
 
 
+# Rerun's served page asks the internet for a web font and its examples list and does without
+# them when they cannot be had: on a machine without a network those requests fail to resolve.
+# Anything else, and anything from the pages' own origin, counts.
+_OFFLINE = re.compile(
+    r"^https://(fonts\.googleapis\.com|fonts\.gstatic\.com|app\.rerun\.io)/\S+ "
+    r"- Failed to load resource: net::ERR_(NAME_NOT_RESOLVED|INTERNET_DISCONNECTED)"
+)
+
+
 def _errors(driver) -> list[dict]:
-    return [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    return [
+        e
+        for e in driver.get_log("browser")
+        if e["level"] == "SEVERE" and not _OFFLINE.match(e["message"])
+    ]
 
 
 def _images_loaded(driver) -> bool:
