@@ -44,10 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uvta-review",
         description="Open archived episodes in the Rerun viewer (same layout as the live "
-        "view, on the capture-time timeline), save them as .rrd recordings, or list an "
-        "archive folder.",
+        "view, on the capture-time timeline), save them as .rrd recordings, list an "
+        "archive folder, or write its QA pages (offline HTML).",
     )
-    p.add_argument("episodes", nargs="*", type=Path, help="episode .mcap files")
+    p.add_argument(
+        "episodes", nargs="*", type=Path, help="episode .mcap files (with --report: a folder)"
+    )
     p.add_argument(
         "--summary", type=Path, metavar="DIR", help="print a table of the episodes under DIR"
     )

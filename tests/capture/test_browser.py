@@ -72,21 +72,31 @@ def _not_blank(img: np.ndarray) -> None:
     assert img.std() > 10 and colours > 50, (img.std(), colours)
 
 
-# Rerun's served page asks the internet for a web font and its examples list and does without
-# them when they cannot be had: on a machine without a network those requests fail to resolve.
-# Anything else, and anything from the pages' own origin, counts.
-_OFFLINE = re.compile(
-    r"^https://(fonts\.googleapis\.com|fonts\.gstatic\.com|app\.rerun\.io)/\S+ "
-    r"- Failed to load resource: net::ERR_(NAME_NOT_RESOLVED|INTERNET_DISCONNECTED)"
+# Rerun's served viewer asks the internet for a web font, its examples list, the latest release
+# and its usage analytics, and does without them; on a machine without a network each such
+# request fails to resolve, and each fetch() of them also logs "Failed to fetch". Those are
+# not the page's errors; anything else, and anything from the viewer's own origin, counts.
+_INTERNET = re.compile(
+    r"^https://(fonts\.googleapis\.com|fonts\.gstatic\.com|app\.rerun\.io|tel\.rerun\.io"
+    r"|api\.github\.com)/\S* - Failed to load resource: "
+    r"net::ERR_(NAME_NOT_RESOLVED|INTERNET_DISCONNECTED)"
 )
+_FETCH_FAILED = re.compile(r"^\S+/re_viewer\.js \d+:\d+ TypeError: Failed to fetch")
 
 
 def _errors(driver) -> list[dict]:
-    return [
-        e
-        for e in driver.get_log("browser")
-        if e["level"] == "SEVERE" and not _OFFLINE.match(e["message"])
-    ]
+    severe = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    offline = [e for e in severe if e["source"] == "network" and _INTERNET.match(e["message"])]
+    fetches = sum("fonts." not in e["message"] for e in offline)  # the font is a <link>
+    out = []
+    for e in severe:
+        if e in offline:
+            continue
+        if fetches and _FETCH_FAILED.match(e["message"]):
+            fetches -= 1
+            continue
+        out.append(e)
+    return out
 
 
 def _images_loaded(driver) -> bool:
