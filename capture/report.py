@@ -27,7 +27,7 @@ from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.capture import report_plots as plots
 from uvta.capture.report_data import EpisodeData, gather
-from uvta.capture.review import _HEADER, summary_row
+from uvta.capture.review import _HEADER, damage_line, summary_row
 from uvta.html_page import GENERATOR, html_page
 
 THUMB_WIDTH = 200
@@ -88,8 +88,15 @@ def _samples(ep: Episode) -> dict[str, int]:
     return counts or {t: i.count for t, i in ep.topics().items() if t != "/diagnostics"}
 
 
-def _row(path: Path, root: Path, link: str | None, state: PageState, ep: Episode | None) -> str:
-    base = dict(zip([*_HEADER, "size", "problems"], summary_row(path), strict=False))
+def _row(
+    path: Path,
+    root: Path,
+    link: str | None,
+    state: PageState,
+    ep: Episode | None,
+    damage: str | None,
+) -> str:
+    base = dict(zip([*_HEADER, "size", "problems"], summary_row(path, damage), strict=False))
     flag, why = base["flag"], base.get("problems", "")
     if state is PageState.DAMAGED and flag != "DAMAGED":
         flag = "DAMAGED"
@@ -207,6 +214,7 @@ def _episode(path: Path, root: Path, out: Path, force: bool) -> tuple[PageState,
     rel = path.relative_to(root) if path != root else Path(path.name)
     page = out / "episodes" / rel.with_suffix(".html")
     link: str | None = f"episodes/{rel.with_suffix('.html').as_posix()}"
+    damage: str | None = None  # unknown until every message has been read
     try:
         ep: Episode | None = open_episode(path)
     except ArchiveError:
@@ -218,11 +226,11 @@ def _episode(path: Path, root: Path, out: Path, force: bool) -> tuple[PageState,
             page.parent.mkdir(parents=True, exist_ok=True)
             try:
                 write_episode_page(ep, page, "../" * len(rel.parts))
-                state = PageState.WRITTEN
-            except ArchiveError:
-                state, link = PageState.DAMAGED, None
+                state, damage = PageState.WRITTEN, ""
+            except ArchiveError as e:
+                state, link, damage = PageState.DAMAGED, None, damage_line(e)
     said = f"{path}: {state.value}" + (f" -> {page}" if link else "")
-    return state, _row(path, root, link, state, ep), said
+    return state, _row(path, root, link, state, ep, damage), said
 
 
 def write_report(

@@ -239,8 +239,13 @@ def _damage(ep: Episode) -> str:
         for _ in ep.messages(decode=False):
             pass
     except ArchiveError as e:
-        return f"{e}; run uvta-repair on it to keep every intact chunk"
+        return damage_line(e)
     return ""
+
+
+def damage_line(e: ArchiveError) -> str:
+    """What the table says of an episode whose messages cannot all be read."""
+    return f"{e}; run uvta-repair on it to keep every intact chunk"
 
 
 def summary_rows(root: Path) -> list[list[str]]:
@@ -248,14 +253,15 @@ def summary_rows(root: Path) -> list[list[str]]:
     return [summary_row(path) for path in find_episodes(root)]
 
 
-def summary_row(path: Path) -> list[str]:
-    """One episode's row of `uvta-review --summary`, then its problems (or why it is unreadable)."""
+def summary_row(path: Path, damage: str | None = None) -> list[str]:
+    """One episode's row of `uvta-review --summary`, then its problems (or why it is unreadable).
+    `damage`: what `_damage` says, from a caller that has just read every message itself."""
     size = f"{path.stat().st_size / 1e6:.1f} MB"
     try:
         ep = open_episode(path)
     except ArchiveError as e:
         return [path.stem, "-", "-", "-", "-", "-", "UNREADABLE", "-", size, str(e)]
-    damage = _damage(ep)
+    damage = _damage(ep) if damage is None else damage
     s, cal = ep.session, ep.calibration
     duration, rates = _rates(ep)
     streams = ", ".join(f"{k} {v:.0f}" for k, v in rates.items())
