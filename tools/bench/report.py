@@ -48,7 +48,12 @@ def simulated_archive(root: Path, seconds: float) -> None:
         "--out",
         str(root / "human"),
     ]
-    subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=600)
+    for _ in range(3):  # a starved machine can keep an emulator from starting in time
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        if done.returncode == 0:
+            break
+    else:
+        sys.exit(f"uvta-capture --sim failed: {done.stderr.strip().splitlines()[-1]}")
     for name, seed in (("demonstration", 1), ("rollout", 2)):
         options = RobotSimOptions(seed=seed, duration_s=seconds)
         robot = SimRobot(options.camera_width, options.camera_height, render=True, seed=seed)
