@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
+import os
 import sys
 from collections.abc import Callable
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from uvta import outputs
 from uvta.calibration.charuco import BoardDetector, BoardSpec, DetectionConfig
 from uvta.calibration.chessboard import ChessboardDetector, ChessboardSpec
 from uvta.calibration.devices import exo_command, fsr_command
@@ -28,6 +30,8 @@ from uvta.calibration.intrinsics import (
 )
 from uvta.calibration.pairing import PairingConfig
 from uvta.calibration.pipeline import PointsInput, run_extrinsics, run_intrinsics
+from uvta.numbers import NumberError, check_number
+from uvta.outputs import OutputError
 from uvta.rig_calibration import CalibrationError, update_section
 
 DEFAULT_FILE = Path("rig-calibration.json")
@@ -79,6 +83,13 @@ def _detector(args: argparse.Namespace) -> BoardDetector | ChessboardDetector:
         return ChessboardDetector(ChessboardSpec(args.squares_x, args.squares_y, args.square), cfg)
     spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)
     return BoardDetector(spec, cfg)
+
+
+def _out_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    p.add_argument(
+        "--force", action="store_true", help="let --out replace an existing file (never an episode)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,13 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
         "inner-corner grid of --squares-x/--squares-y/--square, row by row)",
     )
     g.add_argument("--image-size", metavar="WxH", help="image size, when the file lacks it")
-    s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    _out_args(s)
     s.add_argument(
         "--max-rms",
         type=float,
         help="refuse a worse fit, px (default: 1 px per 1000 px of image diagonal, at least 1)",
     )
-    s.add_argument("--force", action="store_true", help="store the result even above --max-rms")
+    s.add_argument(
+        "--accept-fit", action="store_true", help="store the result even above --max-rms"
+    )
     s.add_argument("--focal-guess", type=float, help="rough focal length, px (default: searched)")
     s.add_argument("--max-views", type=int, default=40, help="views used at most (40)")
     s.add_argument(
@@ -151,7 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     s = sub.add_parser(
-        "extrinsics", parents=[common], help="camera-to-tracker and the wrist frame (hand-eye)"
+        "extrinsics",
+        parents=[common],
+        help="camera-to-tracker and the wrist frame (hand-eye)",
+        description="Camera-to-tracker and board-to-reference (hand-eye, AX = ZB) from an "
+        "episode of the board fixed on the table and the wrist moving around it; the wrist "
+        "frame is then set so that camera-to-wrist equals the robot's camera-to-ee.",
     )
     s.add_argument(
         "--episode",
@@ -172,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="intrinsics JSON (default: the rig calibration's intrinsics)",
     )
     _board_args(s)
-    s.add_argument("--out", type=Path, help="also write the result to this JSON file")
+    _out_args(s)
     s.add_argument("--max-views", type=int, default=80, help="views used at most (80)")
     s.add_argument("--max-gap", type=float, default=0.05, help="tracker gap allowed, s (0.05)")
     s.add_argument("--max-speed", type=float, default=0.05, help="wrist speed allowed, m/s (0.05)")
@@ -183,14 +201,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-residual", type=float, default=5.0, help="refuse a worse rms pose residual, mm (5)"
     )
     s.add_argument(
-        "--force", action="store_true", help="store the result even above --max-residual"
+        "--accept-fit", action="store_true", help="store the result even above --max-residual"
     )
 
     for name, what in (
         ("exo", "exoskeleton encoder zeros and directions from reference poses"),
         ("fsr", "FSR rest levels and a gain check with a known weight"),
     ):
-        s = sub.add_parser(name, parents=[common], help=what)
+        s = sub.add_parser(
+            name,
+            parents=[common],
+            help=what,
+            description=f"{what[0].upper()}{what[1:]}: guided from a live device (--rig, "
+            "Enter per step) or from the windows of a recorded episode (--episode with one "
+            "--at per step).",
+        )
         src = s.add_mutually_exclusive_group(required=True)
         src.add_argument("--episode", type=Path, help="read the stream of a recorded episode")
         src.add_argument("--rig", type=Path, help="rig TOML: read the live device it names")
@@ -203,8 +228,26 @@ def build_parser() -> argparse.ArgumentParser:
         )
         s.add_argument("--seconds", type=float, default=2.0, help="recording per step, s (2)")
         if name == "exo":
-            s.add_argument("--poses", default="flat,fist,spread,thumb_in", help="poses to hold")
+            s.add_argument(
+                "--poses",
+                default="flat,fist,spread,thumb_in",
+                help="poses to hold (flat,fist,spread,thumb_in)",
+            )
             s.add_argument("--exo-toml", type=Path, help="also write the driver's exo TOML here")
+            s.add_argument(
+                "--force",
+                action="store_true",
+                help="let --exo-toml replace an existing file (never an episode)",
+            )
+            s.add_argument(
+                "--max-fit",
+                type=float,
+                default=20.0,
+                help="refuse a fit whose worst joint is further off, deg (20)",
+            )
+            s.add_argument(
+                "--accept-fit", action="store_true", help="store the result even above --max-fit"
+            )
             s.add_argument(
                 "--max-motion",
                 type=float,
@@ -214,9 +257,25 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             s.add_argument("--load-grams", type=float, default=200.0, help="the weight, g (200)")
             s.add_argument(
-                "--fingers", default="thumb,index,middle,ring,little", help="pads to load in turn"
+                "--fingers",
+                default="thumb,index,middle,ring,little",
+                help="pads to load in turn (thumb,index,middle,ring,little)",
             )
+    for name, plugin in _plugins().items():
+        s = sub.add_parser(name, help=plugin.help, description=plugin.description)
+        plugin.configure(s)
     return p
+
+
+def _plugins() -> dict[str, Any]:
+    """Subcommands other rooms offer (entry-point group `uvta.calibrate`), by name."""
+    found = {}
+    for ep in entry_points(group="uvta.calibrate"):
+        try:
+            found[ep.name] = ep.load()
+        except ImportError:  # that room is not installed: its subcommand is simply absent
+            continue
+    return found
 
 
 def _print_intrinsics(res: Any) -> None:
@@ -254,8 +313,6 @@ def _print_intrinsics(res: Any) -> None:
 def _intrinsics(args: argparse.Namespace) -> int:
     if args.folds < 0 or args.folds == 1:
         raise CalibrationError(f"--folds {args.folds}: give 0 (none) or at least 2")
-    if args.out is not None and args.out.exists() and not args.force:
-        raise CalibrationError(f"--out {args.out}: exists; pass --force to replace it")
     cfg = IntrinsicsConfig(focal_guess_px=args.focal_guess, folds=args.folds)
     points = None
     if args.points is not None:
@@ -268,12 +325,12 @@ def _intrinsics(args: argparse.Namespace) -> int:
     for w in res.warnings:
         print(f"WARNING: {w}", file=sys.stderr)
     max_rms = args.max_rms if args.max_rms is not None else default_max_rms(res.image_size)
-    if res.rms_px > max_rms and not args.force:
+    if res.rms_px > max_rms and not args.accept_fit:
         w, h = res.image_size
         said = "--max-rms" if args.max_rms is not None else f"the default --max-rms for {w}x{h}"
         raise CalibrationError(
             f"rms {res.rms_px:.2f} px is above {said} {max_rms:.2f}: check the board flags "
-            "and the worst views (--out lists them), or pass --force; nothing written"
+            "and the worst views (--out lists them), or pass --accept-fit; nothing written"
         )
     doc = {**res.to_dict(), "max_rms_px": max_rms, "board": detector.spec.to_dict()}
     _finish(args, "intrinsics", doc, input_id)
@@ -303,10 +360,10 @@ def _extrinsics(args: argparse.Namespace) -> int:
         print(f"    {name:36s} {c['rotation_deg']:7.3f} deg {c['translation_mm']:7.2f} mm")
     for w in res.warnings:
         print(f"WARNING: {w}", file=sys.stderr)
-    if d["residual_mm"]["rms"] > args.max_residual and not args.force:
+    if d["residual_mm"]["rms"] > args.max_residual and not args.accept_fit:
         raise CalibrationError(
             f"pose residual rms {d['residual_mm']['rms']:.1f} mm is above --max-residual "
-            f"{args.max_residual}: check the intrinsics and the board flags, or pass --force; "
+            f"{args.max_residual}: check the intrinsics and the board flags, or pass --accept-fit; "
             "nothing written"
         )
     wrist_T_tracker, wrist_T_camera = wrist_transforms(res.tracker_T_camera, ee_T_camera)
@@ -330,9 +387,14 @@ def _finish(
     transforms: dict[str, np.ndarray] | None = None,
 ) -> None:
     if getattr(args, "out", None):
-        args.out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+        outputs.write_text(args.out, json.dumps(result, indent=1) + "\n")
         print(f"wrote {args.out}")
-    doc = update_section(args.rig_calibration, section, result, input_id, transforms)
+    try:
+        doc = update_section(args.rig_calibration, section, result, input_id, transforms)
+    except OSError as e:
+        raise CalibrationError(
+            f"--rig-calibration {args.rig_calibration}: cannot write ({e.strerror or e})"
+        ) from None
     print(f"updated {args.rig_calibration} [{section}] (calibration id {doc['calibration_id']})")
     if "wrist_T_tracker" not in doc:
         print("  (run uvta-calibrate extrinsics too: capture needs the wrist transforms)")
@@ -342,14 +404,51 @@ def _finish_for_devices(args: argparse.Namespace) -> Callable[..., None]:
     return lambda section, result, input_id: _finish(args, section, result, input_id)
 
 
+#: Numbers of each subcommand: flag -> (attribute, low, high, low excluded).
+_NUMBERS = {
+    "--max-rms": ("max_rms", 0, 1000, True),
+    "--focal-guess": ("focal_guess", 0, 1e6, True),
+    "--max-views": ("max_views", 3, 100000, False),
+    "--max-gap": ("max_gap", 0, 10, True),
+    "--max-speed": ("max_speed", 0, 10, True),
+    "--max-rate": ("max_rate", 0, 3600, True),
+    "--max-residual": ("max_residual", 0, 1000, True),
+    "--max-motion": ("max_motion", 0, 180, True),
+    "--max-fit": ("max_fit", 0, 180, True),
+    "--seconds": ("seconds", 0, 600, True),
+    "--load-grams": ("load_grams", 0, 100000, True),  # up to 100 kg
+    "--square": ("square", 0, 10, True),
+    "--marker": ("marker", 0, 10, True),
+    "--squares-x": ("squares_x", 2, 1000, False),
+    "--squares-y": ("squares_y", 2, 1000, False),
+    "--min-corners-fraction": ("min_corners_fraction", 0, 1, True),
+    "--max-edge-width": ("max_edge_width", 0, 1000, True),
+}
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Numbers in range and every output writable, before any solve (one-line errors)."""
+    for flag, (attr, low, high, low_open) in _NUMBERS.items():
+        check_number(flag, getattr(args, attr, None), low, high, low_open=low_open)
+    if getattr(args, "marker", None) is not None and args.marker >= args.square:
+        raise CalibrationError(f"--marker {args.marker}: must be smaller than --square")
+    inputs = [getattr(args, a, None) for a in ("episode", "images", "points", "intrinsics")]
+    inputs += [getattr(args, a, None) for a in ("object_points", "robot_camera_to_ee", "rig")]
+    inputs = [i for i in inputs if i is not None]
+    rig = outputs.check_output(args.rig_calibration, "--rig-calibration", force=True, inputs=inputs)
+    if rig.exists() and not os.access(rig, os.W_OK):
+        raise CalibrationError(
+            f"--rig-calibration {rig}: is read-only; make it writable or name another file"
+        )
+    for flag in ("out", "exo_toml"):
+        path = getattr(args, flag, None)
+        if path is not None:
+            outputs.check_output(path, f"--{flag.replace('_', '-')}", args.force, [*inputs, rig])
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `uvta-calibrate`."""
     args = build_parser().parse_args(argv)
-    grams = getattr(args, "load_grams", 1.0)
-    if not (grams > 0 and math.isfinite(grams)):  # also refuses nan
-        print(f"uvta-calibrate fsr: --load-grams {grams}: give the weight's mass in grams, "
-              "more than 0", file=sys.stderr)  # fmt: skip
-        return 2
     commands: dict[str, Callable[[argparse.Namespace], int]] = {
         "intrinsics": _intrinsics,
         "extrinsics": _extrinsics,
@@ -358,9 +457,21 @@ def main(argv: list[str] | None = None) -> int:
     }
     from uvta.drivers.base import DeviceError
 
+    plugins = _plugins()
+    if args.command in plugins:
+        try:
+            return plugins[args.command].run(args)
+        except (OutputError, NumberError) as e:
+            print(f"uvta-calibrate {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"uvta-calibrate {args.command}: stopped; nothing written", file=sys.stderr)
+            return 130
+
     try:
+        _check_args(args)
         return commands[args.command](args)
-    except (CalibrationError, DeviceError) as e:
+    except (CalibrationError, DeviceError, OutputError, NumberError) as e:
         print(f"uvta-calibrate {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

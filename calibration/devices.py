@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from uvta import outputs
 from uvta.calibration.episode_io import Episode
 from uvta.calibration.exo import REFERENCE_POSES, hold_angles, solve_exo
 from uvta.calibration.fsr import GRAVITY, LoadStep, check_fsr
@@ -40,9 +41,11 @@ def _rig_section(path: Path, name: str) -> Any:
 
 def _exo_source(args: argparse.Namespace) -> tuple[Any, str]:
     if args.episode is not None:
+        poses = [n.strip() for n in args.poses.split(",") if n.strip()]
+        windows = parse_windows(args.at, poses)  # the command line first, then the file
         ep = Episode(args.episode)
         t, counts = ep.exo_counts()
-        return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
+        return EpisodeWindows(t, counts, windows), ep.input_id
     from uvta.capture.setup import exo_driver
 
     s = _rig_section(args.rig, "exo")
@@ -94,8 +97,14 @@ def exo_command(args: argparse.Namespace, finish: Finish) -> int:
     print(f"exo zeros and directions from {len(res.poses)} poses; worst fit {worst:.1f} deg")
     for w in res.warnings:
         print(f"WARNING: {w}")
+    max_fit = getattr(args, "max_fit", 180.0)
+    if worst > max_fit and not getattr(args, "accept_fit", False):
+        raise CalibrationError(
+            f"worst joint off by {worst:.1f} deg, above --max-fit {max_fit:g}: check the --at "
+            "windows or hold the poses again, or pass --accept-fit; nothing written"
+        )
     if args.exo_toml:
-        res.calibration().dump(args.exo_toml)
+        outputs.write_text(args.exo_toml, res.calibration().toml_text())
         print(f"wrote {args.exo_toml} (the [exo] calibration file the driver reads)")
     finish("exo", res.to_dict(), input_id)
     return 0
@@ -103,9 +112,11 @@ def exo_command(args: argparse.Namespace, finish: Finish) -> int:
 
 def _fsr_source(args: argparse.Namespace) -> tuple[Any, str]:
     if args.episode is not None:
+        steps = ["rest", *(f.strip() for f in args.fingers.split(",") if f.strip())]
+        windows = parse_windows(args.at, steps)  # the command line first, then the file
         ep = Episode(args.episode)
         t, counts = ep.fsr_counts()
-        return EpisodeWindows(t, counts, parse_windows(args.at)), ep.input_id
+        return EpisodeWindows(t, counts, windows), ep.input_id
     from uvta.capture.setup import fsr_driver
 
     s = _rig_section(args.rig, "fsr")

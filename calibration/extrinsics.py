@@ -362,6 +362,10 @@ def load_transform(path: Path, key: str = "ee_T_camera") -> np.ndarray:
         raise CalibrationError(f"{path}: no such file") from None
     except OSError as e:
         raise CalibrationError(f"{path}: cannot read it ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise CalibrationError(
+            f"{path}: not a text file; give a JSON or TOML file with the 4x4 {key}"
+        ) from None
     try:
         if path.suffix.lower() == ".toml":
             doc: Any = tomllib.loads(text)

@@ -87,18 +87,43 @@ class EpisodeWindows:
         return self._values[keep]
 
 
-def parse_windows(items: list[str]) -> dict[str, tuple[float, float | None]]:
-    """`NAME=START` or `NAME=START:END` (seconds) items of --at."""
+def parse_windows(
+    items: list[str], steps: list[str] | None = None
+) -> dict[str, tuple[float, float | None]]:
+    """`NAME=START` or `NAME=START:END` (seconds) items of --at.
+
+    With `steps`, a name that is no step, and every step without a window, are refused in
+    one error.
+    """
     out: dict[str, tuple[float, float | None]] = {}
     for item in items:
         name, _, when = item.partition("=")
         start, _, end = when.partition(":")
         try:
-            out[name.strip()] = (float(start), float(end) if end else None)
+            window = (float(start), float(end) if end else None)
         except ValueError:
             raise CalibrationError(
                 f"--at {item!r}: expected NAME=SECONDS or NAME=START:END, e.g. flat=2.5"
             ) from None
+        if not (0 <= window[0] < 1e6) or (
+            window[1] is not None and not window[0] < window[1] < 1e6
+        ):
+            raise CalibrationError(
+                f"--at {item!r}: give seconds from 0, with END after START, e.g. flat=2.5:4"
+            )
+        out[name.strip()] = window
+    if steps is not None:
+        unknown = [n for n in out if n not in steps]
+        if unknown:
+            raise CalibrationError(
+                f"--at {', '.join(unknown)}: not a step here; the steps are {', '.join(steps)}"
+            )
+        missing = [n for n in steps if n not in out]
+        if missing:
+            raise CalibrationError(
+                "say when the episode shows each step: "
+                + " ".join(f"--at {n}=SECONDS" for n in missing)
+            )
     return out
 
 

@@ -17,12 +17,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
 from uvta.archive.layout import episode_path, find_unfinished
 from uvta.archive.repair import RepairError, repair_episode
 from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
+from uvta.capture.out_lock import OutLocked, lock_out
 from uvta.capture.recorder import Recorder
 from uvta.capture.retarget import ExoRetargeter
 from uvta.capture.rig import RigFileError, load_rig
@@ -33,6 +35,8 @@ from uvta.drivers.base import DeviceError
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+_MAX_SEED = 40_000  # robot scenes are seed * 100_003 + episode, below 2**32
+_LOCKS: list[IO[str]] = []  # the --out locks this process holds
 _MAX_DURATION_S = 3600.0  # an episode or warm-up longer than an hour is a typing mistake
 _MIN_EPISODE_S = 0.5  # an episode stopped sooner holds nothing anyone meant to record
 _ANSWER_S = 30.0  # a device silent this long after starting never answers (a child process
@@ -67,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="refuse to record without a calibration file",
     )
-    p.add_argument("--seed", type=int, default=0, help="simulated demonstration seed (--sim)")
+    p.add_argument(
+        "--seed", type=int, default=0, help=f"simulated demonstration seed, 0 to {_MAX_SEED} (0)"
+    )
     p.add_argument(
         "--robot",
         action="store_true",
@@ -113,6 +119,8 @@ def _check_args(args: argparse.Namespace) -> None:
             f"--duration {args.duration}: give the seconds per episode, more than 0 and at "
             f"most {_MAX_DURATION_S:.0f} (one hour)"
         )
+    if not 0 <= args.seed <= _MAX_SEED:
+        raise UsageError(f"--seed {args.seed}: give a seed from 0 to {_MAX_SEED}")
     if not 0 <= args.warmup <= _MAX_DURATION_S:
         raise UsageError(
             f"--warmup {args.warmup}: give seconds from 0 to {_MAX_DURATION_S:.0f} (default 12)"
@@ -266,6 +274,11 @@ def _record_one(
 def run(args: argparse.Namespace) -> int:
     """Record episodes as the arguments say; returns the exit code."""
     _check_args(args)
+    try:
+        lock = lock_out(args.out)  # held until this process ends, however it ends
+    except OutLocked as e:
+        raise UsageError(str(e)) from None
+    _LOCKS.append(lock)
     _repair_unfinished(args.out)
     if args.robot:
         return named("robot_episodes")(args)
@@ -384,6 +397,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, RigFileError, CalibrationError, DeviceError, ViewerError) as e:
         print(f"uvta-capture: {e}", file=sys.stderr)
         return 2
+    finally:
+        while _LOCKS:
+            _LOCKS.pop().close()  # the --out lock: the next capture may record there
 
 
 __all__ = ["build_parser", "main", "run"]

@@ -30,6 +30,7 @@ from uvta.capture.retarget import (
     messages,
 )
 from uvta.version import software_version
+from uvta.workers import child_of_parent, pool_size
 
 
 class NotRetargeted(ArchiveError):
@@ -95,9 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("paths", nargs="+", type=Path, help="episode files or archive folders")
     p.add_argument("--exo-model", help="exoskeleton description TOML (default: the built-in)")
     p.add_argument("--urdf", help="hand URDF to retarget to (default: ik/sharpa_wave.urdf)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        help="parallel processes, at most one per file and per CPU (default: one per CPU)",
+    )
     args = p.parse_args(argv)
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         print(f"uvta-retarget: --jobs {args.jobs}: must be at least 1", file=sys.stderr)
         return 2
     try:  # the models, once here: a bad file is one line, not a traceback from every worker
@@ -120,24 +125,52 @@ def main(argv: list[str] | None = None) -> int:
     if not files:
         print("uvta-retarget: no episodes found", file=sys.stderr)
         return 2
-    t0, frames, failed = time.monotonic(), 0, 0
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        jobs = {pool.submit(retarget_episode, f, args.exo_model, args.urdf): f for f in files}
-        for done, fut in enumerate(as_completed(jobs), 1):
-            f = jobs[fut]
-            try:
-                n = fut.result()
-            except NotRetargeted as e:
-                print(f"[{done}/{len(files)}] {e}")
-                continue
-            except ArchiveError as e:
-                failed += 1
-                print(f"[{done}/{len(files)}] skipped: {e}", file=sys.stderr)
-                continue
-            frames += n
-            rate = frames / max(time.monotonic() - t0, 1e-9)
-            print(f"[{done}/{len(files)}] {f}: {n} frames ({rate:.0f} frames/s overall)")
+    for folder in sorted({f.resolve().parent for f in files}):
+        if not os.access(folder, os.W_OK):
+            print(f"uvta-retarget: {folder}: read-only folder; episodes are rewritten beside "
+                  "themselves: make it writable, or copy them elsewhere",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+    pool = ProcessPoolExecutor(pool_size(args.jobs, len(files)), initializer=child_of_parent)
+    try:
+        failed = _run(pool, files, args.exo_model, args.urdf)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        workers = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in workers:
+            proc.kill()  # an episode half-rewritten stays whole: its temporary file is dropped
+        for proc in workers:
+            proc.join(1.0)
+        for f in files:
+            tmp = f.with_name(f.name + ".retargeting")
+            tmp.unlink(missing_ok=True)
+        print("uvta-retarget: stopped (Ctrl-C); the episodes finished so far are retargeted, "
+              "the others untouched", file=sys.stderr)  # fmt: skip
+        return 130
+    pool.shutdown()
     return 1 if failed else 0
+
+
+def _run(pool: ProcessPoolExecutor, files: list[Path], exo_model: str | None,
+         urdf: str | None) -> int:  # fmt: skip
+    """Retarget `files` on `pool`, printing each as it completes; returns how many failed."""
+    t0, frames, failed = time.monotonic(), 0, 0
+    jobs = {pool.submit(retarget_episode, f, exo_model, urdf): f for f in files}
+    for done, fut in enumerate(as_completed(jobs), 1):
+        f = jobs[fut]
+        try:
+            n = fut.result()
+        except NotRetargeted as e:
+            print(f"[{done}/{len(files)}] {e}")
+            continue
+        except ArchiveError as e:
+            failed += 1
+            print(f"[{done}/{len(files)}] skipped: {e}", file=sys.stderr)
+            continue
+        frames += n
+        rate = frames / max(time.monotonic() - t0, 1e-9)
+        print(f"[{done}/{len(files)}] {f}: {n} frames ({rate:.0f} frames/s overall)", flush=True)
+    return failed
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ metadata and printed by `uvta.capture.status`."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from uvta.capture.faults import FaultWindow
@@ -73,6 +73,22 @@ def recorded_span_s(streams: dict[str, StreamStats]) -> float:
     return (max(lasts) - min(firsts)) / 1e9 if firsts and lasts else 0.0
 
 
+def clip_windows(windows: list[FaultWindow], start_ns: int, end_ns: int) -> list[FaultWindow]:
+    """The windows with their times inside the episode [start_ns, end_ns]; losses are kept.
+
+    A window reaching past either end (a fault before the file opened, or one still open when
+    the last sample was written) would otherwise say the episode lasted longer than its span.
+    """
+    out = []
+    for w in windows:
+        start = min(max(w.start_ns, start_ns), end_ns)
+        end = min(max(w.end_ns, start), end_ns)
+        out.append(
+            w if (start, end) == (w.start_ns, w.end_ns) else replace(w, start_ns=start, end_ns=end)
+        )
+    return out
+
+
 def device_drops(
     devices: list[Device], at_start: dict[str, Health], windows: list[FaultWindow]
 ) -> dict[str, int]:
@@ -121,9 +137,11 @@ def build_summary(
 ) -> EpisodeSummary:
     """The summary of an episode opened at `started_ns` (epoch ns): `streams` as the file
     holds them, `problems` the recorder's own lines before the fault and device lines."""
-    drops = device_drops(devices, at_start, faults)
     firsts = [st.first_ns for st in streams.values() if st.first_ns is not None]
     started_ns = min([started_ns, *firsts])
+    lasts = [st.last_ns for st in streams.values() if st.last_ns is not None]
+    faults = clip_windows(faults, started_ns, max([started_ns, *lasts]))
+    drops = device_drops(devices, at_start, faults)
     lines = [w.line(started_ns) for w in faults if w.degrades()]
     problems = problems + lines + device_problems(devices, at_start, drops)
     return EpisodeSummary(

@@ -161,16 +161,20 @@ class ExoCalibration:
                 "exo", where, str(e), "give one value per joint, Sharpa order"
             ) from None
 
-    def dump(self, path: str | Path) -> None:
-        """Write this calibration as a TOML file `load` reads back exactly."""
+    def toml_text(self) -> str:
+        """This calibration as the TOML text `load` reads back exactly."""
         names = ", ".join(f'"{n}"' for n in _joint_names())
         zero = ", ".join(repr(float(z)) for z in self.zero)
         direction = ", ".join(str(int(d)) for d in self.direction)
-        Path(path).write_text(
+        return (
             "# Exoskeleton encoder calibration:\n"
             "# angle = direction * (wrap(count / 16384 * 2 pi) - zero), Sharpa joint order.\n"
             f"joints = [{names}]\nzero = [{zero}]  # rad\ndirection = [{direction}]\n"
         )
+
+    def dump(self, path: str | Path) -> None:
+        """Write this calibration as a TOML file `load` reads back exactly."""
+        Path(path).write_text(self.toml_text())
 
 
 def _joint_names() -> tuple[str, ...]:

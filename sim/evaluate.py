@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as dt
+import io
 import json
 import math
 import sys
@@ -20,7 +21,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from uvta import outputs
 from uvta.archive.layout import episode_path
+from uvta.archive.topics import CAMERA_IMAGE
+from uvta.numbers import check_number
+from uvta.outputs import OutputError
 from uvta.sim.milestones import TASK, Score, score_rollout
 from uvta.sim.mujoco_controller import Q_OPEN, start_pose
 from uvta.sim.mujoco_robot import SimRobot
@@ -153,12 +158,70 @@ def _write(
 
 
 def write_table(path: Path, scores: list[Score]) -> None:
-    """The rollouts as a `uvta-score` table (task,rollout,milestones)."""
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["task", "rollout", "milestones"])
-        for i, s in enumerate(scores):
-            w.writerow([TASK, i, ";".join(s.achieved)])
+    """The rollouts as a `uvta-score` table (task,rollout,milestones), written whole or not."""
+    text = io.StringIO(newline="")
+    w = csv.writer(text)
+    w.writerow(["task", "rollout", "milestones"])
+    for i, s in enumerate(scores):
+        w.writerow([TASK, i, ";".join(s.achieved)])
+    outputs.write_text(path, text.getvalue())
+
+
+def _training_camera(policy: Path) -> tuple[int, int] | None:
+    """The wrist camera size (w, h) of the first robot episode the policy was trained on."""
+    import cv2
+    import numpy as np
+
+    from uvta.archive.reader import ArchiveError, open_episode
+
+    for d in (policy, policy / "policy"):
+        try:
+            manifest = json.loads((d / "manifest.json").read_text())
+        except (OSError, ValueError):
+            continue
+        for row in manifest.get("episodes", []):
+            if row.get("embodiment") != "robot" or not Path(row.get("source", "")).is_file():
+                continue
+            try:
+                for m in open_episode(Path(row["source"])).messages([CAMERA_IMAGE]):
+                    img = cv2.imdecode(np.frombuffer(m.message.data, np.uint8), cv2.IMREAD_COLOR)
+                    return None if img is None else (img.shape[1], img.shape[0])
+            except ArchiveError:
+                continue
+    return None
+
+
+def _check_args(args: argparse.Namespace) -> tuple[int, int]:
+    """The camera size, after every number and device is checked (one-line ValueError)."""
+    try:
+        width, height = (int(v) for v in args.camera.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--camera {args.camera!r}: expected WIDTHxHEIGHT, e.g. 640x480") from None
+    check_number("--rollouts", args.rollouts, 1, 100_000)
+    check_number("--seed", args.seed, 0, 100_000)
+    check_number("--duration", args.duration, 0, 600, low_open=True)
+    if not (32 <= width <= 4096 and 32 <= height <= 4096):
+        raise ValueError(f"--camera {args.camera}: give 32 to 4096 pixels each way, e.g. 640x480")
+    if args.device is not None:
+        import torch
+
+        try:
+            device = torch.device(args.device)
+        except RuntimeError:
+            raise ValueError(
+                f"--device {args.device}: not a torch device; use cpu or cuda"
+            ) from None
+        if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+            raise ValueError(f"--device {args.device}: torch sees {torch.cuda.device_count()} "
+                             "CUDA GPU(s) here; use --device cpu")  # fmt: skip
+    if not args.policy.exists():
+        raise ValueError(f"--policy {args.policy}: no such folder; give a run's policy/ folder")
+    trained = _training_camera(args.policy)
+    if trained is not None and trained != (width, height):
+        raise ValueError(f"--camera {width}x{height}: the policy was trained on "
+                         f"{trained[0]}x{trained[1]} images; pass --camera "
+                         f"{trained[0]}x{trained[1]}")  # fmt: skip
+    return width, height
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,40 +236,38 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--policy", type=Path, required=True, help="policy or checkpoint folder")
     p.add_argument("--rollouts", type=int, default=20, help="number of rollouts (20)")
-    p.add_argument("--seed", type=int, default=0, help="picks the scenes and sampling (0)")
+    p.add_argument("--seed", type=int, default=0, help="picks the scenes and sampling, >= 0 (0)")
     p.add_argument("--out", type=Path, help="where episodes go (default: POLICY/../eval/seedS)")
     p.add_argument("--duration", type=float, default=8.0, help="seconds per rollout (8)")
     p.add_argument("--camera", default="640x480",
-                   help="wrist camera WxH; use the demonstrations' size (640x480)")  # fmt: skip
+                   help="wrist camera WxH; must be the demonstrations' size (640x480)")  # fmt: skip
     p.add_argument("--device", help="torch device (default: CUDA when available, else CPU)")
-    p.add_argument("--force", action="store_true", help="replace an earlier rollouts.csv")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier rollouts.csv (never an episode)")  # fmt: skip
     args = p.parse_args(argv)
     try:
-        width, height = (int(v) for v in args.camera.lower().split("x"))
-    except ValueError:
-        p.error(f"--camera {args.camera!r}: expected WIDTHxHEIGHT, e.g. 640x480")
-    if args.rollouts < 1:
-        p.error(f"--rollouts {args.rollouts}: must be at least 1")
-    if args.duration <= 0:
-        p.error(f"--duration {args.duration}: must be positive seconds")
-    out = args.out or args.policy.resolve().parent / "eval" / f"seed{args.seed}"
-    table = out / "rollouts.csv"
-    if table.exists() and not args.force:
-        print(f"uvta-eval: {table} exists; choose another --out or pass --force", file=sys.stderr)
-        return 2
-    options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
-                          device=args.device)  # fmt: skip
-    try:
+        width, height = _check_args(args)
+        out = args.out or args.policy.resolve().parent / "eval" / f"seed{args.seed}"
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"--out {out}: is a file; name a folder for the rollouts")
+        table = outputs.check_output(out / "rollouts.csv", "--out", args.force)
+        outputs.check_output(out / "summary.json", "--out", force=True)
+        options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
+                              device=args.device)  # fmt: skip
         result = evaluate(args.policy, out, options)
-    except (PolicyError, CheckpointError) as e:
+        write_table(table, result.scores)
+        summary = {"policy": str(args.policy), "seed": args.seed, "rollouts": args.rollouts,
+                   "sr": result.sr, "ci95": list(result.ci),
+                   "scores": [float(s.score) for s in result.scores],
+                   "full": [s.full for s in result.scores]}  # fmt: skip
+        outputs.write_text(out / "summary.json", json.dumps(summary, indent=1))
+    except (PolicyError, CheckpointError, ValueError, OSError) as e:
         print(f"uvta-eval: {e}", file=sys.stderr)
         return 2
-    write_table(table, result.scores)
-    summary = {"policy": str(args.policy), "seed": args.seed, "rollouts": args.rollouts,
-               "sr": result.sr, "ci95": list(result.ci),
-               "scores": [float(s.score) for s in result.scores],
-               "full": [s.full for s in result.scores]}  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    except KeyboardInterrupt:
+        print("uvta-eval: stopped (Ctrl-C); the rollouts finished so far are episodes in "
+              f"{out}, no rollouts.csv written", file=sys.stderr)  # fmt: skip
+        return 130
     lo, hi = result.ci
     print(f"{TASK}  SR {result.sr:.1f}  (95% CI {lo:.1f}-{hi:.1f}, {args.rollouts} rollouts, "
           f"seed {args.seed})  episodes and rollouts.csv in {out}")  # fmt: skip

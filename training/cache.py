@@ -185,12 +185,15 @@ class EpisodeCache:
         marker = _rejected_marker(d)
         if marker.is_file():
             kind, _, why = marker.read_text().partition("\n")
+            why = why.replace(_THIS_FILE, str(archive))  # the path this caller gave
             raise (ArchiveError if kind == "archive" else EpisodeRejected)(f"{archive}: {why}")
         if not (d / "meta.json").is_file():
             try:
                 self._process(archive, d)
             except (ArchiveError, EpisodeRejected) as e:
                 why = str(e).removeprefix(f"{archive}: ")
+                for name in {str(archive.resolve()), str(archive)}:  # a copy has another path
+                    why = why.replace(name, _THIS_FILE)
                 kind = "archive" if isinstance(e, ArchiveError) else "episode"
                 self.root.mkdir(parents=True, exist_ok=True)
                 tmp = marker.with_name(f".{marker.name}.{os.getpid()}")
@@ -238,6 +241,9 @@ class EpisodeCache:
                     raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+_THIS_FILE = "{archive}"  # stands for the file's path in a stored verdict
 
 
 def _rejected_marker(directory: Path) -> Path:

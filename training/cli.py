@@ -12,11 +12,13 @@ from typing import TextIO
 import numpy as np
 import torch
 
+from uvta.outputs import holds_episodes, writable_folder
 from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.config import ConfigError, load_config
 from uvta.training.dataset import DatasetError, EpisodeSet, fit_normalizer, load_episodes
 from uvta.training.frames import FrameConfig
+from uvta.training.memory import check_fits
 from uvta.training.streams import HUMAN, ROBOT
 from uvta.training.train import ABLATIONS, TrainOptions, train
 
@@ -40,29 +42,37 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="archive folders (or .mcap files) with human and robot episodes",
     )
-    p.add_argument("--task", help="train on this task's episodes, e.g. liquid_transfer")
-    p.add_argument("--out", type=Path, help="run folder: checkpoints, policy, logs")
+    p.add_argument("--task", help="required to train: this task's episodes, e.g. liquid_transfer")
+    p.add_argument(
+        "--out",
+        type=Path,
+        metavar="RUN",
+        help="required to train: a new run folder (checkpoints, policy, logs); an existing "
+        "run only with --resume",
+    )
     p.add_argument(
         "--config",
         default="full",
-        help="'full' (the paper's), 'tiny' (CPU smoke runs) or a TOML file",
+        help="'full' (the paper's, for a GPU), 'tiny' (CPU smoke runs) or a TOML file (full)",
     )
-    p.add_argument("--epochs", type=int, help="override the config's epoch count")
-    p.add_argument("--batch-size", type=int, help="override the config's batch size")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument("--epochs", type=int, help="override the config's epoch count (the config's)")
+    p.add_argument("--batch-size", type=int, help="override the config's batch size (the config's)")
+    p.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+    )
     p.add_argument(
         "--ablation",
         choices=list(ABLATIONS),
         default="full",
         help="Table 1 variant: full, human_only, no_tactile_prediction, vision_only, "
         "with_proprio; robot_only (no human episodes) is the 0-human point of the "
-        "scaling study, not a Table 1 row",
+        "scaling study, not a Table 1 row (full)",
     )
     p.add_argument(
         "--human-episodes",
         type=int,
         metavar="N",
-        help="use only N human episodes (the scaling study: 0, 250, 500, ...)",
+        help="use only N human episodes (the scaling study: 0, 250, 500, ...; default all)",
     )
     p.add_argument(
         "--holdout",
@@ -70,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="robot episodes held out to measure action error (default 10%%, >= 1)",
     )
-    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--seed", type=int, help="override the config's seed (the config's)")
     p.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--cache", type=Path, help=f"processed-episode cache ({default_cache_dir()})")
     p.add_argument("--workers", type=int, default=2, help="processes for new archives (2)")
@@ -152,6 +162,31 @@ def _check_args(args: argparse.Namespace) -> None:
         )
 
 
+def _check_out(out: Path, resume: bool, archives: list[Path]) -> None:
+    """A new run folder, or an existing run with --resume; never a file or an archive."""
+    what = f"--out {out}"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{what}: is a file; name a run folder (a new one, or a run + --resume)")
+    resolved = out.resolve()
+    for a in (a.resolve() for a in archives):
+        if a == resolved or a in resolved.parents or resolved in a.parents:
+            raise ValueError(f"{what}: is inside --archives or holds them; name a run folder")
+    held = out.is_dir() and any(out.iterdir())
+    if held and holds_episodes(out):
+        raise ValueError(f"{what}: holds MCAP episodes; name a run folder of its own")
+    if held and not resume:
+        raise ValueError(
+            f"{what}: already holds a run; pass --resume to continue it, or name a new folder"
+        )
+    writable_folder(out, what)
+
+
+def _device(name: str | None) -> torch.device:
+    if name:
+        return torch.device(name)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of uvta-train."""
     args = build_parser().parse_args(argv)
@@ -180,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.task is None or args.out is None:
             raise DatasetError("training needs --task and --out (or use --inspect)")
+        _check_out(args.out, args.resume, args.archives)
+        if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+            check_fits(config, _device(args.device), args.config)
         result = train(
             TrainOptions(
                 archives=args.archives,
@@ -196,9 +234,17 @@ def main(argv: list[str] | None = None) -> int:
                 device=args.device,
             )
         )
-    except (ConfigError, DatasetError, CheckpointError, ValueError) as e:
+    except (ConfigError, DatasetError, CheckpointError, ValueError, MemoryError) as e:
         print(f"uvta-train: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        kept = sorted(args.out.glob("checkpoints/*")) if args.out and args.out.is_dir() else []
+        print(
+            f"uvta-train: stopped (Ctrl-C); {len(kept)} finished checkpoint(s) kept in "
+            f"{args.out}" + (" (--resume continues)" if kept else ""),
+            file=sys.stderr,
+        )
+        return 130
     if int(os.environ.get("RANK", "0")) != 0:
         return 0  # under torchrun only rank 0 reports
     held = result.heldout

@@ -27,6 +27,7 @@ from uvta.archive.reader import ArchiveError
 from uvta.training.cache import CachedEpisode, EpisodeCache
 from uvta.training.normalizer import Normalizer
 from uvta.training.streams import HUMAN, ROBOT, EpisodeRejected
+from uvta.workers import child_of_parent, pool_size
 
 EMBODIMENT_ID = {HUMAN: 0, ROBOT: 1}
 
@@ -105,7 +106,9 @@ def load_episodes(
         t0 = time.monotonic()
         cache_args = (cache.root, cache.frame_config, cache.image_size, cache.vtpm_config)
         if workers > 1 and len(todo) > 1:
-            with ProcessPoolExecutor(workers) as pool:
+            with ProcessPoolExecutor(
+                pool_size(workers, len(todo)), initializer=child_of_parent
+            ) as pool:
                 futures = {pool.submit(_process_one, cache_args, str(p)): p for p in todo}
                 for n, fut in enumerate(as_completed(futures), 1):
                     p = futures[fut]

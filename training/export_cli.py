@@ -40,6 +40,9 @@ def _positive(text: str) -> int:
     return value
 
 
+MAX_IMAGE_PX = 1024  # a wrist image side beyond this is a typo, and one frame would not fit
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line of uvta-export."""
     p = argparse.ArgumentParser(
@@ -75,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     lr.add_argument("--strict", action="store_true",
                     help="a rejected or degraded archive is an error")  # fmt: skip
     lr.add_argument("--force", action="store_true",
-                    help="replace the dataset at --out instead of appending to it")  # fmt: skip
+                    help="replace the dataset at --out instead of appending to it (never a "
+                         "folder of episodes)")  # fmt: skip
     return p
 
 
@@ -145,8 +149,11 @@ def _add_archive(writer: DatasetWriter, ep: CachedEpisode, cols: dict, task: str
 def export(args: argparse.Namespace) -> int:
     """Run one `uvta-export lerobot`; raises ExportError / DatasetError for the user."""
     replace = _check_out(args)
-    if args.image_size % 2 or args.image_size < 16:
-        raise ExportError(f"--image-size {args.image_size}: use an even size of 16 or more")
+    if args.image_size % 2 or not 16 <= args.image_size <= MAX_IMAGE_PX:
+        raise ExportError(f"--image-size {args.image_size}: use an even size from 16 to "
+                          f"{MAX_IMAGE_PX} (the trainer's is 224)")  # fmt: skip
+    if args.fps > 1000:
+        raise ExportError(f"--fps {args.fps}: use at most 1000 frames per second (30)")
     vtpm = VtpmConfig.load()
     cache = EpisodeCache(args.cache, FrameConfig(rate_hz=args.fps), args.image_size)
     settings = {"writer": "uvta-export", "software_version": software_version(),

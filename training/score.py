@@ -38,8 +38,9 @@ MEANINGS = {
     "on: push it fully on",
     "ball_classification": "grasp: grasp the ball securely; placed: place it in a container; "
     "correct_container: the right container for its material",
-    "liquid_transfer": "contact: stable contact with the dropper; draw: draw liquid in; "
-    "transport: lift and carry the filled dropper; dispense: into the target container",
+    "liquid_transfer": "the simulated cup task uvta-eval scores (the paper's real task uses a "
+    "dropper, same keys): contact: stable contact with the cup; draw: lift it; transport: the "
+    "right move for its fill; dispense: poured into the bowl (or put back when empty)",
 }
 COLUMNS = ("task", "rollout", "milestones")
 
@@ -113,7 +114,9 @@ def report(scores: dict[str, list[Fraction]], tasks: list[str]) -> tuple[list[st
     """Printable lines (per-task SR, then the mean) and the rounded mean over `tasks`."""
     missing = [t for t in tasks if t not in scores]
     if missing:
-        raise ScoreError(f"no rollouts for {', '.join(missing)}; the mean needs every task")
+        have = ",".join(t for t in MILESTONES if t in scores)
+        raise ScoreError(f"no rollouts for {', '.join(missing)}; the mean needs every task, "
+                         f"or pass --tasks {have} to average over those only")  # fmt: skip
     lines = []
     rates = []
     for task in tasks:
@@ -167,17 +170,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("csv", type=Path, help="rollout table (task,rollout,milestones)")
     p.add_argument(
         "--tasks",
-        default=",".join(MILESTONES),
-        help="comma-separated tasks the mean is over (default: all five; the paper's "
-        "scaling study uses flip_page,screw_light_bulb,toggle_switch)",
+        help="comma-separated tasks the mean is over (default: all five, or the one task of a "
+        "one-task table such as uvta-eval's rollouts.csv; the paper's scaling study uses "
+        "flip_page,screw_light_bulb,toggle_switch)",
     )
     args = p.parse_args(argv)
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    tasks = [t.strip() for t in (args.tasks or ",".join(MILESTONES)).split(",") if t.strip()]
     unknown = [t for t in tasks if t not in MILESTONES]
     if unknown or not tasks:
-        p.error(f"--tasks: unknown task {unknown[0] if unknown else '(none given)'!r}")
+        print(f"uvta-score: --tasks: unknown task {unknown[0] if unknown else '(none given)'!r}; "
+              f"known: {', '.join(MILESTONES)}", file=sys.stderr)  # fmt: skip
+        return 2
     try:
-        lines, _ = report(read_rollouts(args.csv), tasks)
+        scores = read_rollouts(args.csv)
+        if args.tasks is None and len(scores) == 1:
+            tasks = list(scores)  # one task's table: its SR is the whole answer
+        lines, _ = report(scores, tasks)
     except ScoreError as e:
         print(f"uvta-score: {e}", file=sys.stderr)
         return 2

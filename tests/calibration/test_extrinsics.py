@@ -191,7 +191,7 @@ def test_wrong_square_size_is_told_by_the_trackers_metric_motion(
     rig.write_bytes(chain["rig"].read_bytes())  # the intrinsics, made with the right board
     square, marker = BoardSpec().square * 1.03, BoardSpec().marker * 1.03
     argv = ["--rig-calibration", str(rig), "extrinsics", "--episode", str(path)]
-    argv += ["--robot-camera-to-ee", str(robot_file), "--out", str(out), "--force"]
+    argv += ["--robot-camera-to-ee", str(robot_file), "--out", str(out), "--accept-fit"]
     capsys.readouterr()
     assert main([*argv, "--square", str(square), "--marker", str(marker)]) == 0
     got = json.loads(out.read_text())

@@ -114,7 +114,7 @@ def test_rms_above_the_threshold_is_refused_unless_forced(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "above --max-rms 0.01" in err[0]
     assert not rig.exists()
-    assert main([*args, "--force"]) == 0
+    assert main([*args, "--accept-fit"]) == 0
     assert "intrinsics" in load_document(rig)["sections"]
 
 
