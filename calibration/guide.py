@@ -120,10 +120,8 @@ def parse_windows(
             )
         missing = [n for n in steps if n not in out]
         if missing:
-            raise CalibrationError(
-                "say when the episode shows each step: "
-                + " ".join(f"--at {n}=SECONDS" for n in missing)
-            )
+            given = " ".join(f"--at {n}=SECONDS" for n in missing)
+            raise CalibrationError(f"no {given}: say when the episode shows each step")
     return out
 
 

@@ -135,12 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         failed = _run(pool, files, args.exo_model, args.urdf)
     except KeyboardInterrupt:
-        pool.shutdown(wait=False, cancel_futures=True)
         workers = list((getattr(pool, "_processes", None) or {}).values())
         for proc in workers:
             proc.kill()  # an episode half-rewritten stays whole: its temporary file is dropped
         for proc in workers:
             proc.join(1.0)
+        pool.shutdown(wait=True, cancel_futures=True)  # the pool sees its workers gone
         for f in files:
             tmp = f.with_name(f.name + ".retargeting")
             tmp.unlink(missing_ok=True)

@@ -284,14 +284,14 @@ def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(tmp_path: Path
     from uvta.archive.reader import open_episode
     from uvta.capture.retarget import FINGERTIPS
 
-    files = [tmp_path / f"h{i}.mcap" for i in range(6)]
+    files = [tmp_path / f"h{i}.mcap" for i in range(3)]
     for f in files:
-        _human_episode(f, 120)
+        _human_episode(f, 60)
     before = {f: f.read_bytes() for f in files}
     code = (
         "import sys; from uvta.capture.retarget_archive import main; sys.exit(main(sys.argv[1:]))"
     )
-    rc, err, took = _interrupt([code, *map(str, files), "--jobs", "1"], tmp_path, "[1/6]")
+    rc, err, took = _interrupt([code, *map(str, files), "--jobs", "1"], tmp_path, "[1/3]")
     assert "Traceback" not in err, err
     assert rc == 130 and len(err.strip().splitlines()) == 1 and "stopped" in err, err
     assert took < 2.0

@@ -3,9 +3,12 @@
 The estimate is the weights' share (weights, gradients, AdamW's two moments, the EMA copy:
 5 x 4 bytes per parameter, counted on the meta device so nothing is allocated) plus the
 activations one step keeps for its backward pass: per sample, per ViT block,
-ACT_FLOATS_PER_TOKEN floats per token and the attention scores (heads x tokens^2), times the
-batch. ACT_FLOATS_PER_TOKEN and the fixed overhead are fitted to peak resident memory of real
-training steps on a CPU (tools/bench/train_memory.py prints the comparison).
+ACT_FLOATS_PER_TOKEN floats per token (timm's fused attention keeps no tokens^2 scores), times
+the batch. ACT_FLOATS_PER_TOKEN and the fixed overhead are fitted to the peak resident memory
+of real training steps on a CPU (tools/bench/train_memory.py prints the comparison: the full
+model measured 2.88, 3.23, 3.79, 4.85 GB at batch 1, 2, 4, 8, i.e. 2.6 GB + 0.28 GB a sample;
+the tiny one 0.8 GB). Under bf16 autocast (CUDA) the saved activations are taken as 0.6 of
+that, not measured here.
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ import torch
 
 from uvta.training.config import ModelConfig, RunConfig
 
-ACT_FLOATS_PER_TOKEN = 40  # saved tensors per token and block (LN, qkv, MLP, GELU, residuals)
-OVERHEAD_BYTES = 600e6  # the interpreter, torch, the loader and the cached episodes
+ACT_FLOATS_PER_TOKEN = 20  # saved tensors per token and block (LN, qkv, MLP, GELU, residuals)
+OVERHEAD_BYTES = 750e6  # the interpreter, torch, the loader and the cached episodes
+BF16_ACTIVATIONS = 0.6  # share of the fp32 activations kept under bf16 autocast
 HEADROOM = 0.85  # use at most this share of what the machine has free
 
 
@@ -45,15 +49,18 @@ def parameter_count(cfg: ModelConfig) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def estimate(config: RunConfig, batch_size: int | None = None) -> MemoryEstimate:
+def estimate(
+    config: RunConfig, batch_size: int | None = None, bf16: bool = False
+) -> MemoryEstimate:
     """The memory one step of `config` needs at its (or the given) batch size."""
     m = config.model
     batch = batch_size or config.train.batch_size
     params = parameter_count(m)
     tokens = (m.image_size // m.patch_size) ** 2 + 1
-    per_block = ACT_FLOATS_PER_TOKEN * tokens * m.vit_embed_dim + 2 * m.vit_heads * tokens**2
+    per_block = ACT_FLOATS_PER_TOKEN * tokens * m.vit_embed_dim
     per_sample = per_block * m.vit_depth + 3 * m.image_size**2  # plus the float image
-    return MemoryEstimate(params, 5 * 4 * params, 4.0 * per_sample * batch)
+    share = BF16_ACTIVATIONS if bf16 else 1.0
+    return MemoryEstimate(params, 5 * 4 * params, 4.0 * per_sample * batch * share)
 
 
 def available_bytes(device: torch.device) -> float:
@@ -73,7 +80,7 @@ def available_bytes(device: torch.device) -> float:
 
 def check_fits(config: RunConfig, device: torch.device, config_name: str) -> MemoryEstimate:
     """Refuse (one-line MemoryError) a config the device cannot hold; returns the estimate."""
-    est = estimate(config)
+    est = estimate(config, bf16=config.train.use_bf16(device.type))
     free = available_bytes(device)
     if est.total_bytes > HEADROOM * free:
         where = "this GPU" if device.type == "cuda" else "this machine"
