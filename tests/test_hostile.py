@@ -62,6 +62,9 @@ def ws(tmp_path: Path, episode_bytes: bytes) -> Path:
     (run / "train_log.jsonl").write_text('{"epoch": 1}\n')
     (run / "checkpoints" / "epoch_0001.txt").write_text("weights\n")
     (tmp_path / "views").mkdir()
+    (tmp_path / "policy").mkdir()  # trained on ep.mcap's 64x48 camera (its manifest says so)
+    rows = [{"embodiment": "robot", "source": str(tmp_path / "ep.mcap"), "split": "train"}]
+    (tmp_path / "policy" / "manifest.json").write_text(json.dumps({"episodes": rows}))
     (tmp_path / "rollouts.csv").write_text(
         "task,rollout,milestones\nliquid_transfer,0,contact;draw\nliquid_transfer,1,\n"
     )
@@ -127,6 +130,8 @@ CASES: list[tuple[str, Main, list[str], int, str]] = [
     ("eval --camera 20000x20000", evaluate.main, [*EVAL, "--camera", "20000x20000"], 2,
      "4096"),
     ("eval --camera nonsense", evaluate.main, [*EVAL, "--camera", "big"], 2, "WIDTHxHEIGHT"),
+    ("eval camera unlike the policy's", evaluate.main, ["--policy", "policy"], 2,
+     "trained on 64x48 images; pass --camera 64x48"),
     ("eval no such policy", evaluate.main, ["--policy", "nope"], 2, "no such folder"),
     ("eval --out is a file", evaluate.main, [*EVAL, "--out", "result.json"], 2, "is a file"),
     ("capture --sim --seed -1", capture.main, ["--task", "t", "--sim", "--seed", "-1",
@@ -301,3 +306,47 @@ def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(tmp_path: Path
         if f in done:
             assert FINGERTIPS in open_episode(f).topics()
     assert not list(tmp_path.glob("*.retargeting"))
+
+
+def test_a_stored_verdict_names_the_copy_the_user_gave(tmp_path: Path, episode_bytes: bytes):
+    from uvta.archive.reader import ArchiveError
+    from uvta.training.cache import EpisodeCache
+
+    first, copy = tmp_path / "a" / "ep.mcap", tmp_path / "b" / "ep.mcap"
+    for p in (first, copy):
+        p.parent.mkdir()
+        p.write_bytes(episode_bytes[: len(episode_bytes) // 2])  # the same truncated bytes
+    cache = EpisodeCache(tmp_path / "cache", image_size=32)
+    with pytest.raises(ArchiveError) as e:
+        cache.load(first)
+    assert str(first) in str(e.value)
+    with pytest.raises(ArchiveError) as e:  # remembered by content: not read again
+        cache.load(copy)
+    assert str(copy) in str(e.value) and str(first) not in str(e.value)
+
+
+def test_fault_windows_lie_inside_the_episode() -> None:
+    from uvta.capture.faults import FaultWindow
+    from uvta.capture.summary import clip_windows
+
+    before = FaultWindow(1, "fsr", "samples", start_ns=0, end_ns=4_000, lost=7)
+    after = FaultWindow(2, "exo", "device", start_ns=9_000, end_ns=12_000)
+    inside = FaultWindow(3, "exo", "samples", start_ns=2_000, end_ns=3_000, lost=1)
+    got = clip_windows([before, after, inside], 1_000, 8_000)
+    assert [(w.start_ns, w.end_ns) for w in got] == [(1_000, 4_000), (8_000, 8_000),
+                                                     (2_000, 3_000)]  # fmt: skip
+    assert [w.lost for w in got] == [7, 0, 1]  # what was lost is still counted
+
+
+def test_sim_calibration_inputs_need_no_hardware(tmp_path: Path) -> None:
+    from uvta.archive.reader import open_episode
+    from uvta.archive.topics import CAMERA_IMAGE
+
+    views, board = tmp_path / "views", tmp_path / "board.mcap"
+    assert calibrate.main(["sim-views", str(views), "--views", "4", "--size", "320x240"]) == 0
+    assert len(list(views.iterdir())) == 8  # 4 good, 2 blurred, 2 partial
+    assert calibrate.main(["sim-episode", str(board), "--viewpoints", "4"]) == 0
+    assert open_episode(board).topics()[CAMERA_IMAGE].count > 0
+    ee = json.loads((tmp_path / "ee_T_camera.json").read_text())["ee_T_camera"]
+    assert len(ee) == 4 and ee[3] == [0.0, 0.0, 0.0, 1.0]
+    assert calibrate.main(["sim-episode", str(board)]) == 2  # never over an episode

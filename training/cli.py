@@ -12,7 +12,7 @@ from typing import TextIO
 import numpy as np
 import torch
 
-from uvta.outputs import holds_episodes, writable_folder
+from uvta.outputs import holds_episodes
 from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.config import ConfigError, load_config
@@ -178,7 +178,9 @@ def _check_out(out: Path, resume: bool, archives: list[Path]) -> None:
         raise ValueError(
             f"{what}: already holds a run; pass --resume to continue it, or name a new folder"
         )
-    writable_folder(out, what)
+    existing = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if not os.access(existing, os.W_OK | os.X_OK):  # checked, not created: nothing is left
+        raise ValueError(f"{what}: cannot write in {existing}; choose a writable folder")
 
 
 def _device(name: str | None) -> torch.device:
@@ -215,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.task is None or args.out is None:
             raise DatasetError("training needs --task and --out (or use --inspect)")
-        _check_out(args.out, args.resume, args.archives)
+        if int(os.environ.get("RANK", "0")) == 0:  # under torchrun rank 0 checks for all
+            _check_out(args.out, args.resume, args.archives)
         if int(os.environ.get("WORLD_SIZE", "1")) == 1:
             check_fits(config, _device(args.device), args.config)
         result = train(
