@@ -205,3 +205,25 @@ def test_scripted_quit_stops_before_recording() -> None:
 
     with pytest.raises(CalibrationError, match="operator's request"):
         exo_guide(Never(), ["flat"], 1.0, 2.0, ask=lambda p: "q", say=lambda s: None)
+
+
+def test_cli_refuses_a_fit_beyond_max_fit_unless_accepted(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    truth = mounted(11)
+    windows = {"flat": 0.5, "fist": 3.0, "spread": 5.5, "thumb_in": 8.0}
+    write_exo_episode(tmp_path / "exo.mcap", truth, windows)
+    rig, toml = tmp_path / "rig.json", tmp_path / "exo.toml"
+    argv = ["--rig-calibration", str(rig), "exo", "--episode", str(tmp_path / "exo.mcap"),
+            *[f"--at={n}={s + 0.5}" for n, s in windows.items()], "--seconds", "1",
+            "--exo-toml", str(toml), "--max-fit", "0.001"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "above --max-fit 0.001" in err[0] and "--accept-fit" in err[0]
+    assert not rig.exists() and not toml.exists()
+    assert main([*argv, "--accept-fit"]) == 0
+    assert "exo" in load_document(rig)["sections"] and toml.is_file()
+    capsys.readouterr()
+    assert main([*argv, "--accept-fit"]) == 2  # the TOML now exists: replaced only with --force
+    assert "pass --force" in capsys.readouterr().err
+    assert main([*argv, "--accept-fit", "--force"]) == 0
