@@ -42,6 +42,10 @@ def _rig_section(path: Path, name: str) -> Any:
 def _exo_source(args: argparse.Namespace) -> tuple[Any, str]:
     if args.episode is not None:
         poses = [n.strip() for n in args.poses.split(",") if n.strip()]
+        known = [p.name for p in REFERENCE_POSES]
+        unknown = [n for n in poses if n not in known]
+        if unknown:
+            raise CalibrationError(f"--poses: unknown {', '.join(unknown)}; use {', '.join(known)}")
         windows = parse_windows(args.at, poses)  # the command line first, then the file
         ep = Episode(args.episode)
         t, counts = ep.exo_counts()
@@ -112,7 +116,7 @@ def exo_command(args: argparse.Namespace, finish: Finish) -> int:
 
 def _fsr_source(args: argparse.Namespace) -> tuple[Any, str]:
     if args.episode is not None:
-        steps = ["rest", *(f.strip() for f in args.fingers.split(",") if f.strip())]
+        steps = ["rest", *(f.strip() for f in args.fingers.split(",") if f.strip() in FINGERS)]
         windows = parse_windows(args.at, steps)  # the command line first, then the file
         ep = Episode(args.episode)
         t, counts = ep.fsr_counts()

@@ -53,7 +53,7 @@ def _views(args: argparse.Namespace) -> int:
     check_number("--views", args.views, 4, 200)
     check_number("--seed", args.seed, 0, 2**31 - 1)
     w, h = _size(args.size)
-    folder = outputs.check_output_folder(args.dir, "DIR", force=False)
+    folder = outputs.check_output_folder(args.dir, "DIR", can_force=False)
     views = simulate_views(SimConfig(width=w, height=h, views=args.views, seed=args.seed))
     paths = write_images(views, folder)
     print(f"wrote {len(paths)} views ({w}x{h}: {args.views} good, 2 blurred, 2 partial) to "

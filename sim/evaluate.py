@@ -245,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--force", action="store_true",
                    help="replace an earlier rollouts.csv (never an episode)")  # fmt: skip
     args = p.parse_args(argv)
+    out: Path | None = None
     try:
         width, height = _check_args(args)
         out = args.out or args.policy.resolve().parent / "eval" / f"seed{args.seed}"
@@ -265,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uvta-eval: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("uvta-eval: stopped (Ctrl-C); the rollouts finished so far are episodes in "
-              f"{out}, no rollouts.csv written", file=sys.stderr)  # fmt: skip
+        where = f"episodes in {out}" if out is not None else "nothing written"
+        print(f"uvta-eval: stopped (Ctrl-C); the finished rollouts are {where}, no "
+              "rollouts.csv", file=sys.stderr)  # fmt: skip
         return 130
     lo, hi = result.ci
     print(f"{TASK}  SR {result.sr:.1f}  (95% CI {lo:.1f}-{hi:.1f}, {args.rollouts} rollouts, "

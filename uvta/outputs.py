@@ -81,10 +81,13 @@ def check_output(path: Path, flag: str, force: bool = False, inputs: Iterable[Pa
     return path
 
 
-def check_output_folder(folder: Path, flag: str, force: bool = False) -> Path:
+def check_output_folder(
+    folder: Path, flag: str, force: bool = False, can_force: bool = True
+) -> Path:
     """Refuse an output folder that is a file, or that holds files and no `force`.
 
-    A folder holding MCAP episodes is refused even with `force`.
+    A folder holding MCAP episodes is refused even with `force`; `can_force` says whether
+    the command has the flag, so that the message offers it only then.
     """
     folder = Path(folder)
     what = f"{flag} {folder}"
@@ -94,7 +97,8 @@ def check_output_folder(folder: Path, flag: str, force: bool = False) -> Path:
         if holds_episodes(folder):
             raise OutputError(f"{what}: holds MCAP episodes; name another folder")
         if not force:
-            raise OutputError(f"{what}: is not empty; name another folder or pass {REPLACE_FLAG}")
+            offer = f" or pass {REPLACE_FLAG}" if can_force else ""
+            raise OutputError(f"{what}: is not empty; name a new or empty folder{offer}")
     writable_folder(folder, what)
     return folder
 
