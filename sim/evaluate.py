@@ -192,7 +192,7 @@ def _training_camera(policy: Path) -> tuple[int, int] | None:
 
 
 def _check_args(args: argparse.Namespace) -> tuple[int, int]:
-    """The camera size, after every number and device is checked (one-line ValueError)."""
+    """The camera size, once every number and the device are checked (one-line ValueError)."""
     try:
         width, height = (int(v) for v in args.camera.lower().split("x"))
     except ValueError:
@@ -215,13 +215,18 @@ def _check_args(args: argparse.Namespace) -> tuple[int, int]:
             raise ValueError(f"--device {args.device}: torch sees {torch.cuda.device_count()} "
                              "CUDA GPU(s) here; use --device cpu")  # fmt: skip
     if not args.policy.exists():
-        raise ValueError(f"--policy {args.policy}: no such folder; give a run's policy/ folder")
-    trained = _training_camera(args.policy)
+        raise ValueError(f"--policy {args.policy}: not a checkpoint: no such folder; give a "
+                         "run's policy/ folder")  # fmt: skip
+    return width, height
+
+
+def _check_policy(policy: Path, width: int, height: int) -> None:
+    """The policy was trained on images of the --camera size (where its episodes tell)."""
+    trained = _training_camera(policy)
     if trained is not None and trained != (width, height):
         raise ValueError(f"--camera {width}x{height}: the policy was trained on "
                          f"{trained[0]}x{trained[1]} images; pass --camera "
                          f"{trained[0]}x{trained[1]}")  # fmt: skip
-    return width, height
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -253,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             raise OutputError(f"--out {out}: is a file; name a folder for the rollouts")
         table = outputs.check_output(out / "rollouts.csv", "--out", args.force)
         outputs.check_output(out / "summary.json", "--out", force=True)
+        _check_policy(args.policy, width, height)
         options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
                               device=args.device)  # fmt: skip
         result = evaluate(args.policy, out, options)
