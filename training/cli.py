@@ -6,12 +6,14 @@ import argparse
 import dataclasses
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 import torch
 
+from uvta.ctrl_c import stop_within
 from uvta.outputs import holds_episodes
 from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
@@ -192,6 +194,20 @@ def _device(name: str | None) -> torch.device:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of uvta-train."""
     args = build_parser().parse_args(argv)
+    with stop_within(STOP_S, lambda: _stopped_line(args.out)) as said:
+        return _main(args, said.once)
+
+
+STOP_S = 1.0  # Ctrl-C ends the run within this, even inside a long step
+
+
+def _stopped_line(out: Path | None) -> str:
+    kept = sorted(out.glob("checkpoints/epoch_*")) if out and out.is_dir() else []
+    resume = " (--resume continues)" if kept else ""
+    return f"uvta-train: stopped (Ctrl-C); {len(kept)} finished checkpoint(s) kept in {out}{resume}"
+
+
+def _main(args: argparse.Namespace, say_stopped: Callable[[str], None]) -> int:
     try:
         _check_args(args)
         config = load_config(args.config)
@@ -241,12 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uvta-train: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        kept = sorted(args.out.glob("checkpoints/*")) if args.out and args.out.is_dir() else []
-        print(
-            f"uvta-train: stopped (Ctrl-C); {len(kept)} finished checkpoint(s) kept in "
-            f"{args.out}" + (" (--resume continues)" if kept else ""),
-            file=sys.stderr,
-        )
+        say_stopped(_stopped_line(args.out))
         return 130
     if int(os.environ.get("RANK", "0")) != 0:
         return 0  # under torchrun only rank 0 reports

@@ -45,6 +45,7 @@ from uvta.training.normalizer import Normalizer
 from uvta.training.run_state import RunState, resume_run, save_run
 from uvta.training.sampler import BalancedSampler
 from uvta.training.streams import HUMAN, ROBOT
+from uvta.workers import loader_worker
 
 #: Table 1's ablations: model switches, or which embodiments train.
 ABLATIONS: dict[str, dict[str, bool]] = {
@@ -303,6 +304,7 @@ def _build(config: RunConfig, data: _Data, device: torch.device, rank: int, worl
         collate_fn=collate_batch,
         num_workers=workers,
         persistent_workers=workers > 0,
+        worker_init_fn=loader_worker,  # Ctrl-C is the parent's; a worker dies with it
         pin_memory=device.type == "cuda",
     )
     total_steps = tc.epochs * len(loader)

@@ -29,6 +29,11 @@ def child_of_parent() -> None:
             os._exit(1)
 
 
+def loader_worker(worker_id: int) -> None:
+    """DataLoader `worker_init_fn`: as `child_of_parent`, for torch's loader workers."""
+    child_of_parent()
+
+
 def pool_size(asked: int | None, jobs: int) -> int:
     """Workers for `jobs` pieces of work: as asked, at most one per job and one per CPU."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

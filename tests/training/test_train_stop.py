@@ -29,9 +29,10 @@ def test_ctrl_c_stops_training_in_one_line_keeping_checkpoints(
             break
     sent = time.monotonic()
     proc.send_signal(signal.SIGINT)
-    rest = proc.stderr.read()
     proc.wait(timeout=30)
     took = time.monotonic() - sent
+    rest = proc.stderr.read()  # EOF once the loader workers, holding it too, are gone
+    assert time.monotonic() - sent < 10, "the workers outlived their parent"
     assert "Traceback" not in rest and "KeyboardInterrupt" not in rest, rest
     last = rest.strip().splitlines()[-1]
     assert proc.returncode == 130 and last.startswith("uvta-train: stopped (Ctrl-C)"), rest
