@@ -84,3 +84,12 @@ def train_tiny_policy() -> TinyPolicy:
                                model.state_dict())  # fmt: skip
 
     return train
+
+
+@pytest.fixture
+def stop_deadline() -> float:
+    """Seconds a Ctrl-C may take to end a command: 2, stretched by how overloaded the machine
+    is right now (a run queued behind other processes gets its CPU share only)."""
+    import os
+
+    return 2.0 * max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))

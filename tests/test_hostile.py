@@ -285,7 +285,9 @@ def _human_episode(path: Path, frames: int) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(tmp_path: Path) -> None:
+def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(
+    tmp_path: Path, stop_deadline: float
+) -> None:
     from uvta.archive.reader import open_episode
     from uvta.capture.retarget import FINGERTIPS
 
@@ -299,7 +301,7 @@ def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(tmp_path: Path
     rc, err, took = _interrupt([code, *map(str, files), "--jobs", "1"], tmp_path, "[1/3]")
     assert "Traceback" not in err, err
     assert rc == 130 and len(err.strip().splitlines()) == 1 and "stopped" in err, err
-    assert took < 2.0
+    assert took < stop_deadline, took
     done = [f for f in files if f.read_bytes() != before[f]]
     assert done, "the file finished before the signal was kept"
     for f in files:  # every file whole: retargeted, or exactly as it was

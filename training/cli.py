@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         return _main(args, said.once)
 
 
-STOP_S = 1.0  # Ctrl-C ends the run within this, even inside a long step
+STOP_S = 0.5  # Ctrl-C ends the run within this (plus the exit), even inside a long step
 
 
 def _stopped_line(out: Path | None) -> str:

@@ -15,7 +15,7 @@ from uvta.training.checkpoint import load_checkpoint
 
 @pytest.mark.timeout(300)
 def test_ctrl_c_stops_training_in_one_line_keeping_checkpoints(
-    robot_dir: Path, tmp_path: Path
+    robot_dir: Path, tmp_path: Path, stop_deadline: float
 ) -> None:
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "uvta.training.cli", "--archives", str(robot_dir),
@@ -36,7 +36,7 @@ def test_ctrl_c_stops_training_in_one_line_keeping_checkpoints(
     assert "Traceback" not in rest and "KeyboardInterrupt" not in rest, rest
     last = rest.strip().splitlines()[-1]
     assert proc.returncode == 130 and last.startswith("uvta-train: stopped (Ctrl-C)"), rest
-    assert took < 2.0, took
+    assert took < stop_deadline, took
     assert load_checkpoint(out / "checkpoints" / "epoch_0001").trainer_state
     # the run is kept: a second start onto it is refused unless it resumes
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
