@@ -18,6 +18,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from uvta import outputs
 from uvta.calibration.intrinsics import CELL_NAMES, IntrinsicsConfig, IntrinsicsResult
 from uvta.calibration.pipeline import ExtrinsicsRun
 from uvta.html_page import html_page
@@ -161,14 +162,10 @@ def _warnings(warnings: list[str]) -> str:
 
 
 def _write(path: Path, text: str, force: bool) -> None:
-    if path.exists() and not force:
-        raise CalibrationError(f"--report {path}: exists; pass --force to replace it")
     if path.suffix.lower() not in (".html", ".htm"):
         raise CalibrationError(f"--report {path}: name an .html file to write")
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as e:
-        raise CalibrationError(f"--report {path}: cannot write it ({e.strerror})") from None
+    outputs.check_output(path, "--report", force)  # the one output rule
+    outputs.write_text(path, text)
     print(f"wrote {path}")
 
 
