@@ -62,7 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--rig", type=Path, help="rig TOML file (see README 'Rig file')")
     p.add_argument("--out", type=Path, default=Path("archive"), help="archive root (./archive)")
     p.add_argument("--episodes", type=int, help="record N episodes unattended, then quit")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds per episode (20)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        help="seconds per episode (20; with --robot 8, one scripted demonstration)",
+    )
     p.add_argument("--operator", default=os.environ.get("USER", "unknown"), help="who records")
     p.add_argument("--glove", default="unspecified", help="glove colour/id worn")
     p.add_argument("--calibration", type=Path, help="rig calibration file (uvta-calibrate)")
@@ -131,6 +135,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UsageError("--robot writes simulated robot episodes: use it with --sim")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: must be at least 1")
+    if args.duration is None:  # a robot demonstration is over in 8 s; idle frames teach nothing
+        args.duration = 8.0 if args.robot else 20.0
     if not 0 < args.duration <= _MAX_DURATION_S:  # also refuses nan and inf
         raise UsageError(
             f"--duration {args.duration}: give the seconds per episode, more than 0 and at "
