@@ -10,7 +10,6 @@ import argparse
 import contextlib
 import signal
 import sys
-import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import TextIO
 
 import rerun as rr
 
+from uvta import outputs
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.archive.writer import MAGIC
@@ -141,13 +141,9 @@ def _save_paths(episodes: list[Episode], target: Path, force: bool) -> list[Path
 
 def _writable(folder: Path, flag: str) -> None:
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as e:
-        raise UsageError(
-            f"{flag}: cannot write in {folder} ({e.strerror or e}); choose a writable folder"
-        ) from None
+        outputs.writable_folder(folder, flag)
+    except outputs.OutputError as e:
+        raise UsageError(str(e)) from None
 
 
 def _save(episodes: list[Episode], target: Path, out: TextIO, force: bool = False) -> None:

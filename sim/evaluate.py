@@ -32,6 +32,7 @@ from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import CONTROL_HZ, Layout
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_log
 from uvta.training.checkpoint import CheckpointError
+from uvta.training.device import check_device
 from uvta.training.policy import PolicyError, PolicyRunner, RunnerOptions
 from uvta.training.score import success_rate
 
@@ -208,18 +209,7 @@ def _check_args(args: argparse.Namespace) -> tuple[int, int]:
     check_number("--duration", args.duration, 0, 600, low_open=True)
     if not (32 <= width <= 4096 and 32 <= height <= 4096):
         raise ValueError(f"--camera {args.camera}: give 32 to 4096 pixels each way, e.g. 640x480")
-    if args.device is not None:
-        import torch
-
-        try:
-            device = torch.device(args.device)
-        except RuntimeError:
-            raise ValueError(
-                f"--device {args.device}: not a torch device; use cpu or cuda"
-            ) from None
-        if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-            raise ValueError(f"--device {args.device}: torch sees {torch.cuda.device_count()} "
-                             "CUDA GPU(s) here; use --device cpu")  # fmt: skip
+    check_device(args.device)
     if not args.policy.exists():
         raise ValueError(f"--policy {args.policy}: not a checkpoint: no such folder; give a "
                          "run's policy/ folder")  # fmt: skip

@@ -19,6 +19,7 @@ from uvta.training.cache import EpisodeCache, default_cache_dir
 from uvta.training.checkpoint import CheckpointError
 from uvta.training.config import ConfigError, load_config
 from uvta.training.dataset import DatasetError, EpisodeSet, fit_normalizer, load_episodes
+from uvta.training.device import check_device
 from uvta.training.frames import FrameConfig
 from uvta.training.memory import check_fits
 from uvta.training.streams import HUMAN, ROBOT
@@ -150,18 +151,7 @@ def _check_args(args: argparse.Namespace) -> None:
     ):
         if value is not None and value < least:
             raise ValueError(f"{flag} {value}: must be at least {least}")
-    if args.device is not None:
-        try:
-            device = torch.device(args.device)
-        except RuntimeError:
-            raise ValueError(
-                f"--device {args.device}: not a torch device; use cpu, cuda or cuda:N"
-            ) from None
-        if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-            raise ValueError(
-                f"--device {args.device}: torch sees {torch.cuda.device_count()} CUDA GPU(s) "
-                "here; use --device cpu or a GPU that exists"
-            )
+    check_device(args.device)
     path = Path(args.config)
     if path.suffix == ".toml" and path.is_file() and not path.read_text().strip():
         where = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
