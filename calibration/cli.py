@@ -317,7 +317,7 @@ def _print_intrinsics(res: Any) -> None:
         reasons[key] = reasons.get(key, 0) + 1
     if reasons:
         soft = (
-            " (a soft lens keeps them with a wider --max-edge-width)"
+            " (a soft set keeps them with a larger --max-edge-width-ratio or --max-edge-width)"
             if "blurred" in reasons
             else ""
         )

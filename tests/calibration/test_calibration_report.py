@@ -44,7 +44,7 @@ def photos_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict]:
     work = tmp_path_factory.mktemp("photos")
     args = ["--rig-calibration", str(work / "rig.json"), "intrinsics", "--images", str(PHOTOS)]
     args += ["--pattern", "chessboard", "--squares-x", "9", "--squares-y", "7"]
-    args += ["--max-edge-width", "4", "--out", str(work / "i.json")]
+    args += ["--out", str(work / "i.json")]
     args += ["--report", str(work / "report.html")]
     with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
         assert main(args) == 0
