@@ -26,8 +26,8 @@ import numpy as np
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.capture import report_plots as plots
+from uvta.capture.episode_table import HEADER, damage_line, summary_row
 from uvta.capture.report_data import EpisodeData, gather
-from uvta.capture.review import _HEADER, damage_line, summary_row
 from uvta.html_page import GENERATOR, html_page
 
 THUMB_WIDTH = 200
@@ -96,7 +96,7 @@ def _row(
     ep: Episode | None,
     damage: str | None,
 ) -> str:
-    base = dict(zip([*_HEADER, "size", "problems"], summary_row(path, damage), strict=False))
+    base = dict(zip([*HEADER, "size", "problems"], summary_row(path, damage), strict=False))
     flag, why = base["flag"], base.get("problems", "")
     if state is PageState.DAMAGED and flag != "DAMAGED":
         flag = "DAMAGED"

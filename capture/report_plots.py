@@ -20,7 +20,7 @@ from matplotlib.ticker import MaxNLocator
 from uvta.archive.topics import DIAGNOSTICS
 from uvta.capture.report_data import EpisodeData
 from uvta.hand import FINGER_JOINTS, FINGERS, JOINT_LOWER, JOINT_NAMES, JOINT_UPPER
-from uvta.training.score import MILESTONES
+from uvta.milestones import MILESTONES
 
 DPI = 80
 _MAX_POINTS = 3000

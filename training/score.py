@@ -16,19 +16,8 @@ from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
 
-# task -> milestone key -> score, in the order of the paper's table.
-MILESTONES: dict[str, dict[str, Fraction]] = {
-    "flip_page": {"lift_edge": Fraction("0.3"), "multiple_pages": Fraction("0.7"),
-                  "one_page": Fraction(1)},
-    "screw_light_bulb": {"contact": Fraction("0.2"), "one_turn": Fraction("0.5"),
-                         "lit": Fraction(1)},
-    "toggle_switch": {"contact": Fraction("0.2"), "partial": Fraction("0.6"),
-                      "on": Fraction(1)},
-    "ball_classification": {"grasp": Fraction("0.2"), "placed": Fraction("0.6"),
-                            "correct_container": Fraction(1)},
-    "liquid_transfer": {"contact": Fraction("0.2"), "draw": Fraction("0.5"),
-                        "transport": Fraction("0.7"), "dispense": Fraction(1)},
-}  # fmt: skip
+from uvta.milestones import MILESTONES
+
 MEANINGS = {
     "flip_page": "lift_edge: separate and lift the page edge; multiple_pages: turn several "
     "pages together; one_page: turn exactly one page",

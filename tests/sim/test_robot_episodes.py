@@ -46,7 +46,8 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     assert len(cmd[0].positions) == 22 and cmd[0].names[0] == "thumb_CMC_FE"
 
     # the simulated wrist follows its commands closely but not exactly: each command is paired
-    # with the state it starts from, and the arm's weld is soft
+    # with the state it starts from, the arm's weld is soft, and while a demonstration is
+    # recorded the executed wrist is pushed up to 2.5 cm off the logged command (DART)
     def xyz(m: object) -> np.ndarray:
         p = m.message.pose.position  # type: ignore[attr-defined]
         return np.array([p.x, p.y, p.z])
@@ -54,7 +55,7 @@ def test_robot_episodes_hold_every_contract_topic_at_its_rate(
     want = [xyz(m) for m in ep.messages([ROBOT_EE_COMMAND])]
     got = [xyz(m) for m in ep.messages([ROBOT_EE_POSE])]
     err = np.linalg.norm(np.array(want) - np.array(got), axis=1)
-    assert 0.0 < err[1:].max() < 0.02 and np.linalg.norm(want[-1] - want[0]) > 0.05
+    assert 0.0 < err[1:].max() < 0.045 and np.linalg.norm(want[-1] - want[0]) > 0.05
     assert "robot, cup" in capsys.readouterr().out
 
 

@@ -101,8 +101,17 @@ def test_errors_name_key_and_file(tmp_path: Path, body: str, words: list[str]) -
         assert w in message
 
 
+def test_cpu_recipe() -> None:
+    cfg = load_config("cpu")
+    m = cfg.model
+    assert m.vision_encoder == "resnet" and m.shift_pixels > 0 and cfg.train.steps > 0
+    assert load_config("full").model.vision_encoder == "vit"  # the paper's stays the paper's
+    with pytest.raises(ValueError, match="4 multiples of 16"):
+        dataclasses.replace(m, resnet_widths=(32, 64, 128))
+
+
 def test_missing_file_names_packaged() -> None:
-    with pytest.raises(ConfigError, match="full, tiny"):
+    with pytest.raises(ConfigError, match="full, cpu, tiny"):
         load_config("small")
 
 
