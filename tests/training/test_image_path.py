@@ -40,5 +40,5 @@ def test_a_recorded_frame_is_the_same_policy_input_in_training_and_deployment(
     for k in range(0, len(periods), 7):
         step = robot.log.steps[periods[k]]
         deployed = runner.model_inputs(robot.observation_of(step))["image"][0]
-        trained = torch.from_numpy(np.asarray(episode["images"][k]))
+        trained = torch.from_numpy(np.array(episode["images"][k]))  # a copy: the cache is read-only
         assert torch.equal(deployed, trained), f"cached frame {k}: the two paths differ"
