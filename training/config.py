@@ -22,6 +22,7 @@ CONFIG_DIR = Path(__file__).with_name("configs")
 PACKAGED = ("full", "cpu", "tiny")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 VISION_ENCODERS = ("vit", "resnet")
+PREDICTION_TYPES = ("epsilon", "sample")
 
 
 class ConfigError(ValueError):
@@ -58,6 +59,11 @@ class ModelConfig:
     inference_steps: int = 16  # paper: DDIM reverse steps
     beta_schedule: str = "squaredcos_cap_v2"  # dp: the cosine schedule
     clip_sample: bool = True  # dp: clip the predicted clean chunk to [-1, 1] while sampling
+    # What the U-Net is trained to output (dp's noise-scheduler option): "epsilon", the noise
+    # added (dp's default), or "sample", the clean chunk itself. A small U-Net learns the
+    # clean chunk far faster: predicting the noise asks it to carry the noisy input through
+    # its down-sampling bottleneck, which 64 channels for 31 action values cannot do well.
+    prediction_type: str = "epsilon"
     wrist_loss_weight: float = 0.5  # paper: the wrist and hand groups weigh equally
     hand_loss_weight: float = 0.5  # paper
     tactile_loss_weight: float = 0.2  # paper: lambda
@@ -103,6 +109,10 @@ class ModelConfig:
                 "resnet_widths must be 4 multiples of 16 (GroupNorm of 16 channels a group)",
             ),
             (0 <= self.shift_pixels < self.image_size // 2, "shift_pixels must be in 0..S/2"),
+            (
+                self.prediction_type in PREDICTION_TYPES,
+                f"prediction_type must be one of {PREDICTION_TYPES}",
+            ),
             (
                 self.beta_schedule in BETA_SCHEDULES,
                 f"beta_schedule must be one of {BETA_SCHEDULES}",

@@ -19,7 +19,10 @@ from collections.abc import Callable
 
 import torch
 
-Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x_k, k) -> eps_hat
+#: (x_k, k) -> the model's output: the noise (prediction type "epsilon") or the clean
+#: sample ("sample").
+Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+PREDICTION_TYPES = ("epsilon", "sample")
 
 
 def make_betas(schedule: str, steps: int) -> torch.Tensor:
@@ -62,6 +65,14 @@ class NoiseSchedule:
         """Diffusion steps k drawn uniformly from 0..T-1, shape (batch,), int64."""
         return torch.randint(0, self.steps, (batch,), device=device, generator=generator)
 
+    def target(self, x0: torch.Tensor, eps: torch.Tensor, prediction_type: str) -> torch.Tensor:
+        """What a model of `prediction_type` is trained to output for x_k = noised x0."""
+        if prediction_type == "epsilon":
+            return eps
+        if prediction_type == "sample":
+            return x0
+        raise ValueError(f"unknown prediction type {prediction_type!r}")
+
     def add_noise(self, x0: torch.Tensor, eps: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """x_k = sqrt(alpha_bar_k) x0 + sqrt(1 - alpha_bar_k) eps, per sample k (B,)."""
         ab = self.alpha_bar.to(x0.device)[k].to(x0.dtype).view(-1, *([1] * (x0.dim() - 1)))
@@ -77,8 +88,17 @@ class NoiseSchedule:
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
         clip_sample: bool = True,
+        prediction_type: str = "epsilon",
     ) -> torch.Tensor:
-        """Deterministic DDIM (eta = 0) from Gaussian noise drawn with `generator`."""
+        """Deterministic DDIM (eta = 0) from Gaussian noise drawn with `generator`.
+
+        Each step forms the clean estimate x0 and the noise estimate eps from the model's
+        output (one of them is the output, the other follows from x_k = sqrt(a) x0 +
+        sqrt(1 - a) eps), clips x0 to [-1, 1] with `clip_sample`, and moves to the next level.
+        For "sample" the noise is re-derived from the clipped x0, so the step stays on the
+        line between the two."""
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"unknown prediction type {prediction_type!r}")
         x = torch.randn(shape, device=device, generator=generator, dtype=torch.float32)
         ab = self.alpha_bar.to(torch.float32)
         ts = ddim_timesteps(self.steps, inference_steps)
@@ -86,9 +106,14 @@ class NoiseSchedule:
             a_t = ab[t]
             a_prev = ab[ts[i + 1]] if i + 1 < len(ts) else torch.tensor(1.0)
             k = torch.full((shape[0],), t, device=x.device, dtype=torch.long)
-            eps = denoise(x, k).float()
-            x0 = (x - (1.0 - a_t).sqrt() * eps) / a_t.sqrt()
-            if clip_sample:
-                x0 = x0.clamp(-1.0, 1.0)
+            out = denoise(x, k).float()
+            if prediction_type == "epsilon":
+                eps = out
+                x0 = (x - (1.0 - a_t).sqrt() * eps) / a_t.sqrt()
+                if clip_sample:
+                    x0 = x0.clamp(-1.0, 1.0)
+            else:
+                x0 = out.clamp(-1.0, 1.0) if clip_sample else out
+                eps = (x - a_t.sqrt() * x0) / (1.0 - a_t).sqrt()
             x = a_prev.sqrt() * x0 + (1.0 - a_prev).sqrt() * eps
         return x

@@ -1,10 +1,11 @@
 """The UVTA policy: visual-tactile condition, diffusion action head and tactile world head.
 
-A ViT maps the wrist image to a visual token; the 20-D tactile token (and, with
-`use_proprio`, the normalised joint state) is concatenated to it (early fusion, 404-D with
-the paper's settings). A FiLM 1-D U-Net predicts the noise of a normalised horizon x 31
-action chunk given that condition; a two-layer MLP regresses the future tactile trajectory
-from the same, noise-free condition. Its loss reaches the encoder, never the diffusion.
+A ViT (or a small ResNet) maps the wrist image to a visual token; the 20-D tactile token
+(and, with `use_proprio`, the normalised joint state) is concatenated to it (early fusion,
+404-D with the paper's settings). A FiLM 1-D U-Net predicts the noise (or, with
+prediction_type "sample", the clean chunk) of a normalised horizon x 31 action chunk given
+that condition; a two-layer MLP regresses the future tactile trajectory from the same,
+noise-free condition. Its loss reaches the encoder, never the diffusion.
 
 Batch contract (from the data side): `image` uint8 (B, 3, S, S) RGB; `tactile` float (B, 20)
 in [-1, 1]; `action` float (B, H, 31) normalised; `action_mask` bool (B, H), True on real
@@ -91,10 +92,11 @@ class UVTAPolicy(nn.Module):
         x0 = hold_last_valid(batch["action"].float(), mask)
         eps = torch.randn(x0.shape, device=x0.device, generator=generator)
         k = self.noise.sample_steps(x0.shape[0], x0.device, generator)
-        eps_hat = self.unet(self.noise.add_noise(x0, eps, k), k, cond)
+        out = self.unet(self.noise.add_noise(x0, eps, k), k, cond)
+        target = self.noise.target(x0, eps, cfg.prediction_type)
         w = cfg.wrist_dim
-        wrist = masked_mse(eps_hat[..., :w], eps[..., :w], mask)
-        hand = masked_mse(eps_hat[..., w:], eps[..., w:], mask)
+        wrist = masked_mse(out[..., :w], target[..., :w], mask)
+        hand = masked_mse(out[..., w:], target[..., w:], mask)
         total = cfg.wrist_loss_weight * wrist + cfg.hand_loss_weight * hand
         if self.tactile_head is not None:
             tactile = masked_mse(
@@ -130,6 +132,7 @@ class UVTAPolicy(nn.Module):
             device=cond.device,
             generator=generator,
             clip_sample=self.cfg.clip_sample,
+            prediction_type=self.cfg.prediction_type,
         )
 
     @torch.no_grad()

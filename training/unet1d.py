@@ -1,4 +1,5 @@
-"""A FiLM-conditioned 1-D temporal U-Net that predicts the noise of an action chunk.
+"""A FiLM-conditioned 1-D temporal U-Net that denoises an action chunk (its noise or its
+clean value, as the model is configured).
 
 The layout follows diffusion_policy's ConditionalUnet1D: every level has two residual
 blocks whose GroupNorm+Mish convolutions are modulated (FiLM: per-channel scale and bias)
@@ -64,7 +65,7 @@ class FiLMResBlock(nn.Module):
 
 
 class ConditionalUnet1D(nn.Module):
-    """eps_hat = unet(x_k (B, T, C), k (B,), condition (B, cond_dim)) with shape (B, T, C)."""
+    """out = unet(x_k (B, T, C), k (B,), condition (B, cond_dim)), shape (B, T, C)."""
 
     def __init__(
         self,
@@ -99,7 +100,7 @@ class ConditionalUnet1D(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Predict the noise in x (B, T, C) at steps k (B,) given the condition (B, cond_dim)."""
+        """Denoise x (B, T, C) at steps k (B,) given the condition (B, cond_dim)."""
         c = torch.cat([self.step_embedding(k), cond], dim=-1)
         h = x.transpose(1, 2)
         skips = []

@@ -79,3 +79,51 @@ def test_ddim_with_an_exact_denoiser_recovers_the_data_and_visits_the_steps() ->
     out = s.ddim_sample(oracle, target.shape, 16, generator=torch.Generator().manual_seed(0))
     assert seen == ddim_timesteps(50, 16) and seen[0] == 49
     torch.testing.assert_close(out, target, rtol=1e-4, atol=1e-4)
+
+
+def test_ddim_of_a_clean_sample_model_recovers_the_data() -> None:
+    # A model of prediction type "sample" that knows the data returns it at every level; the
+    # last DDIM step lands on the clean level (alpha_bar = 1), so the result is the data.
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    target = torch.rand(2, 16, 31) * 1.6 - 0.8
+    out = s.ddim_sample(lambda x, k: target.clone(), target.shape, 16,
+                        generator=torch.Generator().manual_seed(0),
+                        prediction_type="sample")  # fmt: skip
+    torch.testing.assert_close(out, target, rtol=1e-5, atol=1e-5)
+
+
+def test_a_clean_sample_model_is_clipped_and_the_noise_follows_from_it() -> None:
+    # One DDIM step by hand (Song et al., Eq. 12 with eta = 0): the clean estimate is clipped
+    # to [-1, 1], the noise estimate is the one that explains x_k from that clipped estimate.
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn((1, 16, 31), generator=torch.Generator().manual_seed(4))
+    wild = torch.full((1, 16, 31), 3.0)
+    out = s.ddim_sample(lambda xk, k: wild, (1, 16, 31), 1, generator=g, prediction_type="sample")
+    # One step from level 49 straight to the clean level: the result is the clipped estimate.
+    torch.testing.assert_close(out, torch.ones_like(x))
+    ts = ddim_timesteps(50, 2)
+    a_t, a_prev = s.alpha_bar[ts[0]].float(), s.alpha_bar[ts[1]].float()
+    x0 = torch.ones_like(x)
+    eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
+    first = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+    seen: list[torch.Tensor] = []
+
+    def model(xk: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        seen.append(xk.clone())
+        return wild
+
+    s.ddim_sample(model, (1, 16, 31), 2, generator=torch.Generator().manual_seed(4),
+                  prediction_type="sample")  # fmt: skip
+    torch.testing.assert_close(seen[1], first)
+
+
+def test_training_targets_follow_the_prediction_type() -> None:
+    s = NoiseSchedule("squaredcos_cap_v2", 50)
+    x0, eps = torch.zeros(2, 3), torch.ones(2, 3)
+    assert torch.equal(s.target(x0, eps, "epsilon"), eps)
+    assert torch.equal(s.target(x0, eps, "sample"), x0)
+    with pytest.raises(ValueError, match="prediction type"):
+        s.target(x0, eps, "v_prediction")
+    with pytest.raises(ValueError, match="prediction type"):
+        s.ddim_sample(lambda x, k: x, (1, 2, 3), 4, prediction_type="v")

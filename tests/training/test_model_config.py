@@ -105,6 +105,9 @@ def test_cpu_recipe() -> None:
     cfg = load_config("cpu")
     m = cfg.model
     assert m.vision_encoder == "resnet" and m.shift_pixels > 0 and cfg.train.steps > 0
+    assert m.prediction_type == "sample" and load_config("full").model.prediction_type == "epsilon"
+    with pytest.raises(ValueError, match="prediction_type must be one of"):
+        dataclasses.replace(m, prediction_type="v_prediction")
     assert load_config("full").model.vision_encoder == "vit"  # the paper's stays the paper's
     with pytest.raises(ValueError, match="4 multiples of 16"):
         dataclasses.replace(m, resnet_widths=(32, 64, 128))

@@ -98,6 +98,27 @@ def test_loss_falls_on_a_fixed_batch() -> None:
     assert after["tactile"] < 0.85 * before["tactile"], (before, after)
 
 
+
+@pytest.mark.timeout(300)
+def test_a_clean_sample_model_learns_to_sample_its_batch() -> None:
+    # The cpu recipe's prediction type on a fixed batch: the loss is the clean chunk's error,
+    # and after a short fit the DDIM-sampled chunks land near the batch's own actions (each
+    # sample has its own image, so the condition tells them apart), far nearer than chance.
+    model = tiny(prediction_type="sample")
+    batch = make_batch(TINY, b=4)
+    batch["action_mask"][:] = True
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    for _ in range(80):
+        opt.zero_grad()
+        model.loss(batch)["loss"].backward()
+        opt.step()
+    model.eval()
+    gen = torch.Generator().manual_seed(0)
+    chunk = model.sample(batch["image"], batch["tactile"], generator=gen)
+    err = float((chunk - batch["action"]).square().mean())
+    chance = float((batch["action"] - batch["action"].roll(1, 0)).square().mean())
+    assert err < 0.4 * chance, (err, chance)
+
 def test_sampling_is_deterministic_given_a_seed() -> None:
     model = tiny().eval()
     batch = make_batch(TINY, b=2)

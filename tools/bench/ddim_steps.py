@@ -8,7 +8,8 @@ The held-out robot episodes are the run's own (its manifest); the error is
 uvta.training.evaluate's, on the same sampling noise for every step count. The first reverse
 step starts at the last training step, where the signal scale sqrt(alpha_bar) is about 1e-3:
 the share of the first clean-chunk estimate that the [-1, 1] clip cuts says how much of it is
-noise divided by that scale (a share near 1 would be clipped noise).
+noise divided by that scale (a share near 1 would be clipped noise). A model that predicts the
+clean chunk (prediction_type "sample", the cpu recipe) gives that estimate directly.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ def first_step_clipped(model: UVTAPolicy, batch: dict[str, torch.Tensor]) -> flo
     x = torch.randn((cond.shape[0], cfg.horizon, cfg.action_dim), generator=g)
     t = ddim_timesteps(cfg.train_diffusion_steps, cfg.inference_steps)[0]
     a_t = model.noise.alpha_bar[t].float()
-    eps = model.unet(x, torch.full((cond.shape[0],), t, dtype=torch.long), cond)
-    x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
+    out = model.unet(x, torch.full((cond.shape[0],), t, dtype=torch.long), cond)
+    x0 = out if cfg.prediction_type == "sample" else (x - (1 - a_t).sqrt() * out) / a_t.sqrt()
     return float((x0.abs() > 1).float().mean())
 
 
