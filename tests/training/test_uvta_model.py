@@ -98,7 +98,6 @@ def test_loss_falls_on_a_fixed_batch() -> None:
     assert after["tactile"] < 0.85 * before["tactile"], (before, after)
 
 
-
 @pytest.mark.timeout(300)
 def test_a_clean_sample_model_learns_to_sample_its_batch() -> None:
     # The cpu recipe's prediction type on a fixed batch: the loss is the clean chunk's error,
@@ -118,6 +117,7 @@ def test_a_clean_sample_model_learns_to_sample_its_batch() -> None:
     err = float((chunk - batch["action"]).square().mean())
     chance = float((batch["action"] - batch["action"].roll(1, 0)).square().mean())
     assert err < 0.4 * chance, (err, chance)
+
 
 def test_sampling_is_deterministic_given_a_seed() -> None:
     model = tiny().eval()
