@@ -20,6 +20,7 @@ from uvta.sim.mujoco_task import CONTROL_HZ, Layout, TaskSim
 from uvta.sim.mujoco_touch import Touch
 from uvta.sim.scene import CUP_COLOURS, TABLE_COLOURS
 from uvta.training.policy import Observation
+from uvta.training.privileged import privileged_state, table_points
 
 JPEG_QUALITY = 90
 
@@ -153,7 +154,9 @@ class SimRobot:
             image = cv2.imdecode(np.frombuffer(s.jpeg, np.uint8), cv2.IMREAD_COLOR)
         else:
             image = self._renderer.render(self.sim.time)
-        return Observation(image, s.token, s.wrist.copy(), s.joints.astype(np.float32))
+        cup, bowl = table_points(self.sim.layout.cup_xy, self.sim.layout.bowl_xy)
+        return Observation(image, s.token, s.wrist.copy(), s.joints.astype(np.float32),
+                           privileged_state(s.wrist, cup, bowl))  # fmt: skip
 
     def execute(self, wrist_targets: np.ndarray, joint_targets: np.ndarray) -> None:
         """Move through the waypoints, one per control period (1/30 s)."""

@@ -30,8 +30,9 @@ from uvta.training.streams import EpisodeRejected, EpisodeStreams, read_streams
 from uvta.training.vtpm import DEFAULT_CONFIG, Vtpm, VtpmConfig
 
 # 2: the measured wrist kept; 3: joint holes retargeted with poses and dt; 4: images decoded
-# whole (not at a reduced DCT scale), as deployment decodes them
-FORMAT_VERSION = 4
+# whole (not at a reduced DCT scale), as deployment decodes them; 5: a simulated episode's
+# scene record kept in meta.json (the privileged state of uvta.training.privileged)
+FORMAT_VERSION = 5
 ARRAYS = ("images", "tactile", "joints", "action", "action_mask", "tactile_target",
           "tactile_mask", "image_offset_ns", "times_ns", "span", "wrist")  # fmt: skip
 _HASH_INDEX = "digests.json"
@@ -222,6 +223,7 @@ class EpisodeCache:
             "notes": streams.notes + frames.notes,
             "image_offset_ms_max": float(np.abs(arrays["image_offset_ns"]).max() / 1e6),
             "settings": self.settings_hash,
+            "scene": streams.scene,
         }
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".processing-", dir=self.root))

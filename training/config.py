@@ -21,7 +21,7 @@ from uvta.tomlsection import read_toml, section
 CONFIG_DIR = Path(__file__).with_name("configs")
 PACKAGED = ("full", "cpu", "tiny")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
-VISION_ENCODERS = ("vit", "resnet")
+VISION_ENCODERS = ("vit", "resnet", "state")
 PREDICTION_TYPES = ("epsilon", "sample")
 
 
@@ -42,6 +42,8 @@ class ModelConfig:
     vit_heads: int = 6  # ViT-S
     # "vit" (the paper's) or "resnet": a small ResNet with GroupNorm and a spatial
     # soft-argmax, diffusion_policy's image encoder, whose token also has vit_embed_dim values.
+    # "state": no image; an MLP over a simulated scene's privileged state (the ladder's first
+    # learned rung, uvta.training.privileged), not deployable on a real robot.
     vision_encoder: str = "vit"
     resnet_widths: tuple[int, ...] = (32, 64, 128, 256)  # four stages of one basic block
     resnet_keypoints: int = 32  # dp: spatial soft-argmax keypoints

@@ -26,6 +26,7 @@ from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError
 from uvta.training.cache import CachedEpisode, EpisodeCache
 from uvta.training.normalizer import Normalizer
+from uvta.training.privileged import privileged_state, scene_points
 from uvta.training.streams import HUMAN, ROBOT, EpisodeRejected
 from uvta.workers import child_of_parent, pool_size
 
@@ -154,23 +155,42 @@ def fit_normalizer(episodes: Iterable[CachedEpisode]) -> Normalizer:
 
     def fields(ep: CachedEpisode) -> tuple[str, dict[str, np.ndarray]]:
         mask = np.asarray(ep["action_mask"])
-        return ep.embodiment, {
+        out = {
             "action": np.asarray(ep["action"])[mask],
             "tactile": np.asarray(ep["tactile"]),
             "proprio": np.asarray(ep["joints"]),
         }
+        if ep.meta.get("scene"):  # a simulated episode: its privileged state too
+            out["state"] = episode_state(ep)
+        return ep.embodiment, out
 
     return Normalizer.fit(fields(e) for e in episodes)
 
 
-class UVTADataset(Dataset):
-    """Normalised samples (one per frame with a real first action) from processed episodes."""
+def episode_state(ep: CachedEpisode) -> np.ndarray:
+    """(T, 15) privileged state of every frame of a simulated episode (DatasetError if real)."""
+    try:
+        cup, bowl = scene_points(ep.meta.get("scene") or {})
+    except ValueError as e:
+        raise DatasetError(f"{ep.meta.get('source', ep.directory)}: {e}; the privileged-state "
+                           "policy trains on simulated robot episodes only") from None  # fmt: skip
+    return privileged_state(np.asarray(ep["wrist"]), cup, bowl)
 
-    def __init__(self, episodes: list[CachedEpisode], normalizer: Normalizer) -> None:
+
+class UVTADataset(Dataset):
+    """Normalised samples (one per frame with a real first action) from processed episodes.
+
+    With `state`, each sample also has the privileged state (uvta.training.privileged) of its
+    frame; every episode must then be a simulated one."""
+
+    def __init__(
+        self, episodes: list[CachedEpisode], normalizer: Normalizer, state: bool = False
+    ) -> None:
         if not episodes:
             raise DatasetError("no episodes to train on")
         self.episodes = episodes
         self.normalizer = normalizer
+        self.states = [episode_state(ep) for ep in episodes] if state else None
         eps, frames = [], []
         for i, ep in enumerate(episodes):
             ok = np.flatnonzero(np.asarray(ep["action_mask"])[:, 0])
@@ -209,6 +229,8 @@ class UVTADataset(Dataset):
             tt = ep["tactile_target"][f]
             parts.setdefault("tactile_target", []).append(norm(emb, "tactile", tt))
             parts.setdefault("tactile_mask", []).append(ep["tactile_mask"][f])
+            if self.states is not None:
+                parts.setdefault("state", []).append(norm(emb, "state", self.states[e][f]))
         for k, v in parts.items():
             out[k] = torch.from_numpy(np.concatenate(v)[pos])  # back to the asked order
         out["embodiment"] = torch.from_numpy(self.embodiment_of[idx])
@@ -221,4 +243,4 @@ def collate_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 __all__ = ["EMBODIMENT_ID", "DatasetError", "EpisodeSet", "Rejected", "UVTADataset",
-           "collate_batch", "fit_normalizer", "load_episodes"]  # fmt: skip
+           "collate_batch", "episode_state", "fit_normalizer", "load_episodes"]  # fmt: skip

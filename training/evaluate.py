@@ -68,7 +68,8 @@ def _squared_errors(
         if observations[i : i + batch_size] != targets[i : i + batch_size]:
             obs = dataset.__getitems__(observations[i : i + batch_size])
             obs = {k: v.to(device) for k, v in obs.items()}
-        pred = model.sample(obs["image"], obs["tactile"], obs["proprio"], generator=gen)
+        pred = model.sample(obs["image"], obs["tactile"], obs["proprio"], generator=gen,
+                            state=obs.get("state"))  # fmt: skip
         mask = b["action_mask"].to(pred.dtype)
         target = b["action"]
         sq_norm += float((((pred - target) ** 2).mean(-1) * mask).sum())

@@ -20,6 +20,7 @@ from torch import nn
 
 from uvta.training.config import ModelConfig
 from uvta.training.diffusion import NoiseSchedule
+from uvta.training.privileged import STATE_DIM
 from uvta.training.unet1d import ConditionalUnet1D
 from uvta.training.vision import VisionEncoder
 
@@ -44,7 +45,12 @@ class UVTAPolicy(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.vision = VisionEncoder(cfg)
+        self.state_input = cfg.vision_encoder == "state"
+        self.vision: nn.Module = (
+            nn.Sequential(nn.Linear(STATE_DIM, 256), nn.Mish(), nn.Linear(256, cfg.vit_embed_dim))
+            if self.state_input
+            else VisionEncoder(cfg)
+        )
         self.unet = ConditionalUnet1D(
             channels=cfg.action_dim,
             cond_dim=cfg.condition_dim,
@@ -63,10 +69,21 @@ class UVTAPolicy(nn.Module):
         self.noise = NoiseSchedule(cfg.beta_schedule, cfg.train_diffusion_steps)
 
     def encode(
-        self, image: torch.Tensor, tactile: torch.Tensor, proprio: torch.Tensor | None = None
+        self,
+        image: torch.Tensor,
+        tactile: torch.Tensor,
+        proprio: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The fused condition (B, condition_dim): visual token [+ tactile] [+ proprio]."""
-        parts = [self.vision(image)]
+        """The fused condition (B, condition_dim): visual token [+ tactile] [+ proprio].
+
+        A privileged-state model (vision_encoder "state") encodes `state` in place of the image."""
+        if self.state_input:
+            if state is None:
+                raise ValueError("this model conditions on the privileged state; pass it")
+            parts = [self.vision(state.float())]
+        else:
+            parts = [self.vision(image)]
         if self.cfg.use_tactile_input:
             parts.append(tactile.to(parts[0].dtype))
         if self.cfg.use_proprio:
@@ -84,7 +101,8 @@ class UVTAPolicy(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Training loss and its parts ("loss", "wrist", "hand", "tactile"), masked means."""
         cfg = self.cfg
-        cond = self.encode(batch["image"], batch["tactile"], batch.get("proprio"))
+        cond = self.encode(batch["image"], batch["tactile"], batch.get("proprio"),
+                           batch.get("state"))  # fmt: skip
         mask = batch["action_mask"]
         # Padded steps carry no target; holding the last real action there (as the episode
         # end would) makes the loss independent of whatever the padding holds, since the
@@ -121,9 +139,10 @@ class UVTAPolicy(nn.Module):
         tactile: torch.Tensor,
         proprio: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        state: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """A normalised action chunk (B, horizon, action_dim) by DDIM (cfg.inference_steps)."""
-        cond = self.encode(image, tactile, proprio)
+        cond = self.encode(image, tactile, proprio, state)
         shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
         return self.noise.ddim_sample(
             lambda x, k: self.unet(x, k, cond),
@@ -137,12 +156,16 @@ class UVTAPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_tactile(
-        self, image: torch.Tensor, tactile: torch.Tensor, proprio: torch.Tensor | None = None
+        self,
+        image: torch.Tensor,
+        tactile: torch.Tensor,
+        proprio: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The tactile head's normalised future trajectory (B, horizon, tactile_dim)."""
         if self.tactile_head is None:
             raise RuntimeError("this model has no tactile head (use_tactile_head is false)")
-        return self._tactile(self.encode(image, tactile, proprio))
+        return self._tactile(self.encode(image, tactile, proprio, state))
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per part: vision, unet, tactile_head and total."""

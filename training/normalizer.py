@@ -18,7 +18,7 @@ import torch
 
 from uvta.training.frames import WRIST_DIM
 
-FIELDS = ("action", "tactile", "proprio")
+FIELDS = ("action", "tactile", "proprio", "state")  # state: simulated episodes only
 _ROT6D = slice(3, WRIST_DIM)
 _EPS = 1e-6  # a channel that never moves maps to 0 rather than dividing by ~0
 

@@ -25,6 +25,7 @@ from uvta.training.config import RunConfig
 from uvta.training.frames import JOINT_DIM, TACTILE_DIM, WRIST_DIM
 from uvta.training.model import UVTAPolicy
 from uvta.training.normalizer import Normalizer
+from uvta.training.privileged import STATE_DIM
 from uvta.training.rotation import anchor_targets
 
 ROBOT = "robot"
@@ -51,6 +52,9 @@ class Observation:
     tactile: np.ndarray  # (20,) raw VTPM token (the runner subtracts the rollout's baseline)
     wrist_pose: np.ndarray  # (4, 4) live wrist pose in the robot's world frame
     joints: np.ndarray | None = None  # (22,) measured hand joints; needed with use_proprio
+    #: (15,) privileged state of a simulated scene (uvta.training.privileged); needed by a
+    #: privileged-state policy only, which no real robot can feed.
+    state: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,7 @@ def check_robot_statistics(normalizer: Normalizer, config: RunConfig, where: str
     need = ["action"]
     need += ["tactile"] if config.model.use_tactile_input else []
     need += ["proprio"] if config.model.use_proprio else []
+    need += ["state"] if config.model.vision_encoder == "state" else []
     have = normalizer.stats.get(ROBOT, {})
     missing = [f for f in need if f not in have]
     if missing:
@@ -160,12 +165,19 @@ class PolicyRunner:
                 raise PolicyError("this policy conditions on the joint state (use_proprio)")
             q = np.asarray(obs.joints, np.float32).reshape(JOINT_DIM)
             out["proprio"] = torch.from_numpy(self.normalizer.normalize(ROBOT, "proprio", q))[None]
+        if cfg.vision_encoder == "state":
+            if obs.state is None:
+                raise PolicyError("this policy conditions on a simulated scene's privileged "
+                                  "state, which this robot does not give")  # fmt: skip
+            s = np.asarray(obs.state, np.float32).reshape(STATE_DIM)
+            out["state"] = torch.from_numpy(self.normalizer.normalize(ROBOT, "state", s))[None]
         return {k: v.to(self.device) for k, v in out.items()}
 
     def sample(self, obs: Observation) -> torch.Tensor:
         """The normalised chunk (horizon, 31) for one observation (16 DDIM steps)."""
         x = self.model_inputs(obs)
-        chunk = self.model.sample(x["image"], x["tactile"], x.get("proprio"), self.generator)
+        chunk = self.model.sample(x["image"], x["tactile"], x.get("proprio"), self.generator,
+                                  state=x.get("state"))  # fmt: skip
         return chunk[0]
 
     def decode(self, normalized: torch.Tensor | np.ndarray, live_pose: np.ndarray) -> ActionChunk:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uvta.archive.reader import ArchiveError, Episode, open_episode
+from uvta.archive.reader import SCENE, ArchiveError, Episode, open_episode
 from uvta.archive.topics import (
     CAMERA_IMAGE,
     EXO,
@@ -62,6 +62,9 @@ class EpisodeStreams:
     joints: Stream  # (N, 22) measured Sharpa joints (human: retargeted)
     wrist_command: Stream | None = None  # robot only: commanded wrist (N, 4, 4)
     joints_command: Stream | None = None  # robot only: commanded joints (N, 22)
+    #: The `uvta.scene` record of a simulated episode (cup and bowl on the table, fill):
+    #: empty for real recordings. Only the ladder's privileged-state rung reads it.
+    scene: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)  # what was skipped while reading
 
 
@@ -229,6 +232,7 @@ def _read_robot(ep: Episode, vtpm: Vtpm) -> EpisodeStreams:
         joints=s[ROBOT_HAND_STATE],
         wrist_command=s[ROBOT_EE_COMMAND],
         joints_command=s[ROBOT_HAND_COMMAND],
+        scene=dict(ep.metadata.get(SCENE, {})),
     )
 
 

@@ -1,6 +1,6 @@
 """The ladder: from the task's ceiling down to a trained policy, one link at a time.
 
-    python tools/bench/ladder.py --robot DIR [--human DIR] [--rungs 0,2,3,4] [--seeds 3]
+    python tools/bench/ladder.py --robot DIR [--human DIR] [--rungs 0,1,2,3,4] [--seeds 3]
                                  [--rollouts 20] [--config cpu] [--report ladder.json]
 
 Each rung isolates one link of archive -> policy -> robot, so a policy that fails says where:
@@ -8,12 +8,15 @@ Each rung isolates one link of archive -> policy -> robot, so a policy that fail
 0. the scripted expert on the evaluation scenes (the ceiling) and an open-loop replay of the
    nearest demonstration by start pose (uvta.sim.open_loop: the floor; a task where it
    scores well needs no perception);
+1. a privileged-state policy (uvta.training.privileged: where the cup began and the bowl is,
+   in the wrist frame, and the wrist pose; touch; no image), `--config` with the image
+   encoder swapped for an MLP over that state (`--state-steps`): if it fails, the fault is in
+   diffusion, anchoring or execution, not perception;
 2. one demonstration overfitted (`--overfit-steps`), rolled out in its own scene: if it
    cannot redo what it saw, the fault is in diffusion, anchoring or execution;
 3. `--config` on the robot episodes only, every `--variants` (full, vision_only, ...);
 4. the same co-trained with the human episodes of `--human`.
 
-Rung 1, a privileged-state policy (cup pose, wrist pose, touch; no image), is not built yet.
 Every policy is trained by `uvta-train`'s own loop and scored by `uvta-eval`'s (the same
 unseen scenes for every rung, disjoint from the demonstrations'); the report gains each run
 as it ends. The decision column is the share of rollouts that lifted the cup and then took
@@ -23,6 +26,7 @@ the right branch (pour a full cup, put an empty one back): touch-blind, it is a 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -97,21 +101,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", type=Path, required=True,
                    help="robot demonstrations (uvta-capture --sim --robot)")  # fmt: skip
     p.add_argument("--human", type=Path, help="human episodes for rung 4")
-    p.add_argument("--rungs", default="0,2,3,4", help="comma-separated rungs (0,2,3,4)")
+    p.add_argument("--rungs", default="0,1,2,3,4", help="comma-separated rungs (0,1,2,3,4)")
     p.add_argument("--task", default="liquid_transfer")
     p.add_argument("--config", default="cpu", help="config of rungs 2-4 (cpu)")
     p.add_argument("--variants", default="full,vision_only", help="ablations of rungs 3 and 4")
     p.add_argument("--seeds", type=int, default=3, help="training seeds per variant (3)")
     p.add_argument("--rollouts", type=int, default=20, help="rollouts per policy (20)")
     p.add_argument("--overfit-steps", type=int, default=600, help="rung 2's steps (600)")
+    p.add_argument("--state-steps", type=int, default=1800, help="rung 1's steps (1800)")
     p.add_argument("--out", type=Path, default=Path("ladder"), help="runs and rollouts (ladder/)")
     p.add_argument("--cache", type=Path, help="processed-episode cache")
     p.add_argument("--report", type=Path, default=Path("ladder.json"), help="runs as JSON")
     p.add_argument("--force", action="store_true", help="replace an existing --report")
     args = p.parse_args(argv)
     rungs = {r.strip() for r in args.rungs.split(",") if r.strip()}
-    if rungs - {"0", "2", "3", "4"}:
-        p.error(f"--rungs {args.rungs}: choose from 0, 2, 3, 4 (rung 1 is not built yet)")
+    if rungs - {"0", "1", "2", "3", "4"}:
+        p.error(f"--rungs {args.rungs}: choose from 0, 1, 2, 3, 4")
     if "4" in rungs and args.human is None:
         p.error("rung 4 co-trains with human episodes: give --human DIR")
     variants = [v for v in args.variants.split(",") if v]
@@ -137,6 +142,12 @@ def main(argv: list[str] | None = None) -> int:
     if "0" in rungs:
         for row in rung0(args.robot, args.rollouts):
             keep(row)
+    if "1" in rungs:
+        model = dataclasses.replace(config.model, vision_encoder="state", shift_pixels=0)
+        cfg = dataclasses.replace(config, model=model).with_train(steps=args.state_steps)
+        for seed in range(args.seeds):
+            keep(_train_and_eval("privileged_state", "1", [args.robot], cfg, seed, "full", args,
+                                 evals))  # fmt: skip
     if "2" in rungs:
         first = sorted(find_episodes(args.robot))[0]
         seed = int(json.loads(open_episode(first).session["rig"])["seed"])

@@ -57,6 +57,8 @@ _TRACKER_SCHEMAS = (
     (re.compile(r"/robot/tactile/[^/]+/deformation"), "foxglove.RawImage"),
 )
 SESSION, CALIBRATION, SUMMARY = "uvta.session", "uvta.calibration", "uvta.summary"
+#: A simulated episode's scene (where the cup and bowl stood, the fill); real ones have none.
+SCENE = "uvta.scene"
 # What a damaged file makes the mcap reader, the decompressor or protobuf raise (TypeError:
 # a damaged schema record that protobuf cannot build into its descriptor pool).
 _DAMAGE = (McapError, DecodeError, ZstdError, ValueError, KeyError, TypeError, struct.error,
