@@ -5,9 +5,10 @@ policy's first few millimetres of drift take it where no demonstration went. So 
 demonstration is recorded, the pose the robot executes is pushed off the demonstrator's
 command in a few smooth bumps (a raised-cosine shift of up to `max_shift_m` and a turn of up
 to `max_yaw_rad` about world z, each over `window_s`), while the episode records the
-demonstrator's own command as the action. The demonstrator is closed-loop on the simulator's
-state, so the recorded chunks hold the way back to its path from wherever the wrist was
-pushed (Laskey et al., DART, 2017).
+demonstrator's own command as the action. The demonstrator computes every command from the
+measured pose (uvta.sim.mujoco_controller), so the recorded command is its own for the state
+the push left, and the chunks hold the way to its goal from wherever the wrist was pushed
+(Laskey et al., DART, 2017).
 
 The bumps fall in the approach and the carry, never while the fingers close, the cup is
 weighed or set down, so the touch reading the decision rests on is the one it would be.
@@ -27,10 +28,12 @@ class CommandNoise:
 
     max_shift_m: float = 0.025  # per axis, in x, y and z (z at half)
     max_yaw_rad: float = 0.15
-    window_s: tuple[float, float] = (0.35, 0.7)  # each bump's length, drawn in this range
-    #: Phases (s from the episode start) a bump may fall in, with one bump each: the reach to
-    #: the pre-grasp and the first part of the carry or put-back.
-    phases: tuple[tuple[float, float], ...] = ((0.05, 1.05), (4.0, 4.9))
+    window_s: tuple[float, float] = (0.25, 0.5)  # each bump's length, drawn in this range
+    #: Times (s from the episode start) a bump may fall in, one bump each: about when the
+    #: demonstrator reaches for the pre-grasp and carries a full cup. Only those phases are
+    #: pushed (uvta.sim.mujoco_controller.NOISY_PHASES); a bump cut short by its phase's end
+    #: leaves the wrist where it was pushed, and the demonstrator goes on from there.
+    phases: tuple[tuple[float, float], ...] = ((0.05, 0.7), (3.2, 3.9))
     probability: float = 0.8  # chance each phase gets its bump
 
 
@@ -57,17 +60,24 @@ class NoiseInjector:
             yaw = float(rng.uniform(-1.0, 1.0) * noise.max_yaw_rad)
             self.bumps.append(_Bump(t0, length, shift, yaw))
 
-    def perturb(self, pose: np.ndarray, t: float) -> np.ndarray:
-        """`pose` (4 x 4, world) as executed at time t: shifted and turned about its origin."""
+    def offset(self, t: float) -> tuple[np.ndarray, float]:
+        """The bumps' shift (m, world) and turn (rad about world z) at time t."""
         for b in self.bumps:
             if b.t0 <= t <= b.t0 + b.length:
                 s = float(np.sin(np.pi * (t - b.t0) / b.length) ** 2)
-                out = pose.copy()
-                turn = Rotation.from_rotvec([0.0, 0.0, b.yaw * s]).as_matrix()
-                out[:3, :3] = turn @ pose[:3, :3]
-                out[:3, 3] = pose[:3, 3] + b.shift * s
-                return out
-        return pose
+                return b.shift * s, b.yaw * s
+        return np.zeros(3), 0.0
+
+    def nudge(self, pose: np.ndarray, t: float, dt: float) -> np.ndarray:
+        """`pose` (4 x 4, world) as executed at time t: moved by how much the bumps grew since
+        t - dt. The demonstrator commands from the measured pose, so these nudges add up to
+        the bump while it rises and take it back as it falls, unless the demonstrator has
+        already steered the wrist towards its goal from where it was pushed."""
+        (s1, y1), (s0, y0) = self.offset(t), self.offset(t - dt)
+        out = pose.copy()
+        out[:3, :3] = Rotation.from_rotvec([0.0, 0.0, y1 - y0]).as_matrix() @ pose[:3, :3]
+        out[:3, 3] = pose[:3, 3] + (s1 - s0)
+        return out
 
 
 __all__ = ["CommandNoise", "NoiseInjector"]

@@ -7,7 +7,14 @@ and compares the pads' reading with what they read before the lift (the same gri
 still on the table). A clearly heavier reading means water: carry it to the bowl and pour;
 otherwise put the cup back and let go.
 
-Motion is planned in the cup's frame for the carrying phases (the grasp the hand actually
+It is a state machine on the simulator's state (`Phase`): each phase has a goal, each
+command is one control period's step from the measured wrist towards it, and a phase ends
+when the wrist has arrived (or stopped near its goal), never at a clock time. So a push off
+the path (the demonstrations' DART noise, uvta.sim.command_noise) is answered by the command
+the demonstrator gives for the pushed state, and what a policy learns from the recorded
+actions is a function of what it can observe, not of when or where a demonstration began.
+
+Goals are planned in the cup's frame for the carrying phases (the grasp the hand actually
 achieved, measured after the lift, maps cup poses to wrist poses), so a cup gripped a few
 millimetres off still ends up over the bowl.
 """
@@ -15,9 +22,10 @@ millimetres off still ends up over the bowl.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from uvta.hand import FINGER_JOINTS, FINGERS
 from uvta.sim.command_noise import CommandNoise, NoiseInjector
@@ -44,16 +52,6 @@ POUR_ANGLE = 1.9  # rad the cup tilts over the bowl
 #: (measured: empty cups read about -9, full ones 70 to 90).
 FULL_RISE = 30.0
 DURATION_S = 8.0
-
-
-def _lerp_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
-    s = float(np.clip(s, 0.0, 1.0))
-    s = s * s * (3.0 - 2.0 * s)
-    out = np.eye(4)
-    out[:3, 3] = a[:3, 3] + (b[:3, 3] - a[:3, 3]) * s
-    rots = Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]]))
-    out[:3, :3] = Slerp([0.0, 1.0], rots)(s).as_matrix()
-    return out
 
 
 def grasp_pose(cup_xy: np.ndarray) -> np.ndarray:
@@ -89,17 +87,106 @@ class Decision:
     full: bool
 
 
+class Phase(Enum):
+    """The demonstrator's steps, in order (the two endings after WEIGH)."""
+
+    REACH = "reach"  # to the pre-grasp, back from and below the grasp
+    APPROACH = "approach"  # along the hand to the grasp
+    CLOSE = "close"  # fingers close until they touch, then squeeze
+    LIFT = "lift"
+    WEIGH = "weigh"  # hold still while touch is read
+    CARRY = "carry"  # full: the cup to beside the bowl
+    TILT = "tilt"  # full: tip it over the bowl
+    POUR = "pour"  # full: hold it tipped
+    UNTILT = "untilt"  # full: back upright beside the bowl
+    LOWER = "lower"  # empty: the cup back onto the table
+    RELEASE = "release"  # empty: open the hand
+    AWAY = "away"  # empty: back off
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How fast a feedback phase moves and when it has arrived."""
+
+    speed: float  # m/s at most
+    turn: float  # rad/s at most
+    arrive_m: float
+    arrive_rad: float
+    timeout_s: float
+
+
+#: Motion phases: the command is one control period's step from the measured pose towards the
+#: phase's goal, at most `speed` and `turn` (the arm's soft tracking lags, so the wrist moves
+#: about 55-80% of that), so wherever the wrist is pushed the next command heads for the goal
+#: from there (DART needs exactly this). A phase that has not arrived by its timeout moves on.
+MOTIONS = {
+    Phase.REACH: Motion(0.50, 1.5, 0.004, np.radians(1.5), 2.0),
+    Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
+    Phase.LIFT: Motion(0.35, 0.8, 0.003, np.radians(1.5), 1.5),
+    Phase.CARRY: Motion(0.45, 1.5, 0.005, np.radians(2.0), 2.0),
+    Phase.TILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
+    Phase.UNTILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
+    Phase.LOWER: Motion(0.25, 0.8, 0.002, np.radians(1.5), 1.5),
+    Phase.AWAY: Motion(0.25, 0.8, 0.003, np.radians(1.5), 2.0),
+}
+GAIN = 1.0  # of the remaining way per period, within the speed limits
+REST_M, REST_RAD = 0.0005, np.radians(0.2)  # per control period: the wrist has stopped
+STALL_M, STALL_RAD = 0.025, np.radians(15.0)  # ... this near its goal: as near as it gets
+#: Phases whose executed commands the DART noise may push: the reach and the carry, never
+#: while the fingers close, the cup is weighed, tipped or set down.
+NOISY_PHASES = frozenset({Phase.REACH, Phase.CARRY})
+CLOSE_S, WEIGH_S, POUR_S, RELEASE_S = 1.0, 0.7, 0.8, 0.5
+
+
+def step_towards(current: np.ndarray, goal: np.ndarray, motion: Motion) -> np.ndarray:
+    """The pose one control period from `current` towards `goal` (both 4 x 4, world)."""
+    dt = 1.0 / CONTROL_HZ
+    out = np.eye(4)
+    d = goal[:3, 3] - current[:3, 3]
+    dist = float(np.linalg.norm(d))
+    move = min(motion.speed * dt, GAIN * dist)
+    out[:3, 3] = current[:3, 3] + (d / dist * move if dist > 1e-9 else 0.0)
+    rel = Rotation.from_matrix(goal[:3, :3] @ current[:3, :3].T).as_rotvec()
+    angle = float(np.linalg.norm(rel))
+    turn = min(motion.turn * dt, GAIN * angle)
+    step = Rotation.from_rotvec(rel / angle * turn if angle > 1e-9 else np.zeros(3))
+    out[:3, :3] = step.as_matrix() @ current[:3, :3]
+    return out
+
+
+def arrived(current: np.ndarray, goal: np.ndarray, motion: Motion, last: np.ndarray) -> bool:
+    """Whether the wrist is within the motion's tolerances of `goal`, or has stopped near it
+    (given the measured pose one period ago): a load on the arm's soft tracking holds it a
+    little short, a full cup by about 14 mm, and the table stops a cup set down."""
+    dist = float(np.linalg.norm(goal[:3, 3] - current[:3, 3]))
+    rel = float(Rotation.from_matrix(goal[:3, :3] @ current[:3, :3].T).magnitude())
+    if dist < motion.arrive_m and rel < motion.arrive_rad:
+        return True
+    moved = float(np.linalg.norm(current[:3, 3] - last[:3, 3]))
+    turned = float(Rotation.from_matrix(current[:3, :3] @ last[:3, :3].T).magnitude())
+    return dist < STALL_M and rel < STALL_RAD and moved < REST_M and turned < REST_RAD
+
+
 class ScriptedController:
-    """Commands one waypoint per control period for a SimRobot, from the start of a rollout."""
+    """Commands one waypoint per control period for a SimRobot, from the start of a rollout.
+
+    Closed-loop on the simulator's state: each phase ends when the wrist (or the cup it
+    holds) has arrived, or the fingers have closed, or a hold has lasted, never at a clock
+    time; and each wrist command is computed from the measured pose."""
 
     def __init__(self, robot: SimRobot) -> None:
         self.robot = robot
         layout = robot.sim.layout
         self.layout = layout
-        self.start = start_pose(layout)
         self.grasp = grasp_pose(layout.cup_xy)
         self.pre = self.grasp.copy()
         self.pre[:3, 3] += R_GRASP @ WRIST_T_PALM[:3, :3] @ np.array([-0.03, 0.0, -0.03])
+        self.lifted = self.grasp.copy()
+        self.lifted[2, 3] += LIFT
+        self.down = self.grasp.copy()
+        self.down[2, 3] += 0.004
+        self.away = self.pre.copy()
+        self.away[2, 3] += 0.05
         self.closure = np.zeros(5)
         self.touched = np.full(5, -1.0)
         self.grip_reading: list[float] = []
@@ -107,7 +194,10 @@ class ScriptedController:
         self.decision: Decision | None = None
         self.wrist_t_cup: np.ndarray | None = None
         self._held: np.ndarray | None = None
+        self.phase = Phase.REACH
+        self.phase_k = 0  # control periods spent in the current phase
         self.k = 0
+        self._last = robot.sim.wrist_pose()  # the measured pose one period ago
 
     def _hand(self) -> np.ndarray:
         q = Q_OPEN.copy()
@@ -124,75 +214,81 @@ class ScriptedController:
             limit = 1.0 if self.touched[f] < 0 else min(1.0, self.touched[f] + SQUEEZE)
             self.closure[f] = min(limit, self.closure[f] + CLOSE_RATE)
 
-    def command(self) -> tuple[np.ndarray, np.ndarray]:
-        """The next waypoint (wrist pose, 22 joints) given the robot's state now."""
-        t = self.k / CONTROL_HZ
-        self.k += 1
-        token_sum = float(self.robot.last.token.sum())
-        if t < 1.0:
-            return _lerp_pose(self.start, self.pre, t / 1.0), self._hand()
-        if t < 1.6:
-            return _lerp_pose(self.pre, self.grasp, (t - 1.0) / 0.5), self._hand()
-        if t < 2.6:
-            self._close()
-            if t >= 2.3:
-                self.grip_reading.append(token_sum)
-            return self.grasp, self._hand()
-        lifted = self.grasp.copy()
-        lifted[2, 3] += LIFT
-        if t < 3.3:
-            return _lerp_pose(self.grasp, lifted, (t - 2.6) / 0.6), self._hand()
-        if t < 4.0:
-            if t >= 3.6:
-                self.hold_reading.append(token_sum)
-            return lifted, self._hand()
-        if self.decision is None:
-            rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
-            self.decision = Decision(rise, rise > FULL_RISE)
-            self.wrist_t_cup = (
-                np.linalg.inv(self.robot.sim.wrist_pose()) @ self.robot.sim.cup_pose()
-            )
-        if self.decision.full:
-            return self._pour(t, lifted), self._hand()
-        return self._put_back(t, lifted)
+    def _next(self, phase: Phase) -> None:
+        self.phase, self.phase_k = phase, 0
 
-    def _pour(self, t: float, lifted: np.ndarray) -> np.ndarray:
+    def _cup_goals(self) -> dict[Phase, np.ndarray]:
+        """Cup poses (world) of the pour: beside the bowl, tipped over it."""
         assert self.wrist_t_cup is not None
-        cup_t_wrist = np.linalg.inv(self.wrist_t_cup)
-        held = lifted @ self.wrist_t_cup  # the cup as it hangs after the lift
+        held = self.lifted @ self.wrist_t_cup  # the cup as it hangs after the lift
         bx, by = self.layout.bowl_xy
         tilt = Rotation.from_rotvec([-POUR_ANGLE, 0.0, 0.0]).as_matrix()  # mouth towards +y
-        axis = tilt[:, 2]
-        mouth = np.array([bx, by, BOWL_HEIGHT + 0.08])
         poured = np.eye(4)
         poured[:3, :3] = tilt @ held[:3, :3]
-        poured[:3, 3] = mouth - CUP_HEIGHT * axis
+        poured[:3, 3] = np.array([bx, by, BOWL_HEIGHT + 0.08]) - CUP_HEIGHT * tilt[:, 2]
         carry = held.copy()
         carry[:3, 3] = [bx, by - 0.12, BOWL_HEIGHT + 0.06]
-        if t < 5.2:
-            cup = _lerp_pose(held, carry, (t - 4.0) / 1.2)
-        elif t < 6.0:
-            cup = _lerp_pose(carry, poured, (t - 5.2) / 0.8)
-        elif t < 6.8:
-            cup = poured
-        else:
-            cup = _lerp_pose(poured, carry, (t - 6.8) / 0.8)
-        return cup @ cup_t_wrist
+        return {Phase.CARRY: carry, Phase.TILT: poured, Phase.UNTILT: carry}
 
-    def _put_back(self, t: float, lifted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        down = self.grasp.copy()
-        down[2, 3] += 0.004
-        if t < 4.8:
-            return _lerp_pose(lifted, down, (t - 4.0) / 0.8), self._hand()
-        if t < 5.5:
-            s = min(1.0, (t - 4.8) / 0.5)
+    def _goal(self) -> np.ndarray:
+        """The wrist goal of the current motion phase."""
+        fixed = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted,
+                 Phase.LOWER: self.down, Phase.AWAY: self.away}  # fmt: skip
+        if self.phase in fixed:
+            return fixed[self.phase]
+        assert self.wrist_t_cup is not None
+        return self._cup_goals()[self.phase] @ np.linalg.inv(self.wrist_t_cup)
+
+    def command(self) -> tuple[np.ndarray, np.ndarray]:
+        """The next waypoint (wrist pose, 22 joints) given the robot's state now."""
+        self.k += 1
+        self.phase_k += 1
+        held_s = self.phase_k / CONTROL_HZ
+        now = self.robot.sim.wrist_pose()
+        last, self._last = self._last, now
+        token_sum = float(self.robot.last.token.sum())
+        if self.phase is Phase.CLOSE:
+            self._close()
+            if held_s > CLOSE_S - 0.3:
+                self.grip_reading.append(token_sum)
+            if held_s >= CLOSE_S:
+                self._next(Phase.LIFT)
+            return step_towards(now, self.grasp, MOTIONS[Phase.APPROACH]), self._hand()
+        if self.phase is Phase.WEIGH:
+            if held_s > 0.3:
+                self.hold_reading.append(token_sum)
+            if held_s >= WEIGH_S:
+                self._decide(now)
+            return step_towards(now, self.lifted, MOTIONS[Phase.LIFT]), self._hand()
+        if self.phase is Phase.POUR:
+            if held_s >= POUR_S:
+                self._next(Phase.UNTILT)
+            return step_towards(now, self._goal_of(Phase.TILT), MOTIONS[Phase.TILT]), self._hand()
+        if self.phase is Phase.RELEASE:
             if self._held is None:
                 self._held = self.closure.copy()
-            self.closure = self._held * (1.0 - s)
-            return down, self._hand()
-        away = self.pre.copy()
-        away[2, 3] += 0.05
-        return _lerp_pose(down, away, (t - 5.5) / 1.0), self._hand()
+            self.closure = self._held * max(0.0, 1.0 - held_s / RELEASE_S)
+            if held_s >= RELEASE_S:
+                self._next(Phase.AWAY)
+            return step_towards(now, self.down, MOTIONS[Phase.LOWER]), self._hand()
+        motion, goal = MOTIONS[self.phase], self._goal()
+        if arrived(now, goal, motion, last) or held_s >= motion.timeout_s:
+            following = {Phase.REACH: Phase.APPROACH, Phase.APPROACH: Phase.CLOSE,
+                         Phase.LIFT: Phase.WEIGH, Phase.CARRY: Phase.TILT, Phase.TILT: Phase.POUR,
+                         Phase.LOWER: Phase.RELEASE}  # fmt: skip
+            if self.phase in following:
+                self._next(following[self.phase])
+        return step_towards(now, goal, motion), self._hand()
+
+    def _goal_of(self, phase: Phase) -> np.ndarray:
+        assert self.wrist_t_cup is not None
+        return self._cup_goals()[phase] @ np.linalg.inv(self.wrist_t_cup)
+
+    def _decide(self, now: np.ndarray) -> None:
+        rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
+        self.decision = Decision(rise, rise > FULL_RISE)
+        self.wrist_t_cup = np.linalg.inv(now) @ self.robot.sim.cup_pose()
+        self._next(Phase.CARRY if self.decision.full else Phase.LOWER)
 
 
 def run_scripted(
@@ -210,7 +306,9 @@ def run_scripted(
     injector = NoiseInjector(noise, noise_seed) if noise is not None else None
     for k in range(round(duration_s * CONTROL_HZ)):
         wrist, q = ctl.command()
-        executed = injector.perturb(wrist, k / CONTROL_HZ) if injector is not None else None
+        executed = None
+        if injector is not None and ctl.phase in NOISY_PHASES:
+            executed = injector.nudge(wrist, k / CONTROL_HZ, 1.0 / CONTROL_HZ)
         robot.step(wrist, q, executed)
     return ctl
 
@@ -220,6 +318,8 @@ __all__ = [
     "Q_OPEN",
     "R_GRASP",
     "Decision",
+    "Motion",
+    "Phase",
     "ScriptedController",
     "grasp_pose",
     "run_scripted",

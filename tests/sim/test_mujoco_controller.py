@@ -9,12 +9,12 @@ import numpy as np
 
 from uvta.sim.command_noise import CommandNoise
 from uvta.sim.milestones import score_rollout
-from uvta.sim.mujoco_controller import run_scripted
+from uvta.sim.mujoco_controller import Q_OPEN, Phase, ScriptedController, run_scripted, start_pose
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 
 SCENES = 8
-DURATION_S = 6.2  # both endings are complete by then (pour at 5.7 s, let go by 5.8 s)
+DURATION_S = 6.2  # both endings are complete by then (poured by about 5 s, let go by 5.2 s)
 
 
 def test_scenes_draw_the_wrist_start_apart_from_the_cup() -> None:
@@ -47,12 +47,34 @@ def test_perturbed_demonstrations_recover_and_still_succeed() -> None:
     wins, pushed = 0, []
     for i in range(SCENES):
         lay = Layout.sample(2000 + i)
+        run_scripted(robot, lay, DURATION_S)
+        calm = np.array([s.wrist[:3, 3] for s in robot.log.steps])
         run_scripted(robot, lay, DURATION_S, CommandNoise(), noise_seed=2000 + i)
         steps = robot.log.steps
-        # The logged command is the demonstrator's own, not the perturbed pose sent: the
-        # measured wrist strays from it by centimetres while a bump lasts.
-        gap = max(np.linalg.norm(s.wrist[:3, 3] - s.wrist_command[:3, 3]) for s in steps[:40])
-        pushed.append(gap)
+        # The executed pose was pushed: the wrist's path leaves the unperturbed one's by
+        # centimetres, and the demonstrator, commanding from the measured pose, still
+        # finishes the task from wherever it was pushed.
+        path = np.array([s.wrist[:3, 3] for s in steps])
+        pushed.append(float(np.linalg.norm(path - calm, axis=1).max()))
         wins += score_rollout(robot.log).score == Fraction(1)
     assert np.median(pushed) > 0.008
     assert wins >= SCENES - 1
+
+
+def test_each_command_is_computed_from_the_measured_pose() -> None:
+    # DART's premise: the action logged for a perturbed state is the demonstrator's own for
+    # that state. Push the executed wrist by hand for a while; the logged commands follow it
+    # (each within one step of the measured pose), and the reach still arrives.
+    robot = SimRobot(render=False)
+    lay = Layout.sample(7)
+    robot.reset(lay, start_pose(lay), Q_OPEN)
+    ctl = ScriptedController(robot)
+    shove = np.eye(4)
+    shove[:3, 3] = [0.0, 0.004, 0.0]  # 4 mm sideways per period for 10 periods
+    for k in range(60):
+        wrist, q = ctl.command()
+        robot.step(wrist, q, shove @ wrist if 5 <= k < 15 else None)
+    steps = robot.log.steps
+    lead = [np.linalg.norm(s.wrist_command[:3, 3] - s.wrist[:3, 3]) for s in steps[:-1]]
+    assert max(lead) <= 0.5 / 30 + 1e-6  # never more than one period at the reach's speed
+    assert ctl.phase is not Phase.REACH  # it got to the pre-grasp all the same
