@@ -1,1 +1,1 @@
-"""Capture: host clock, recorder and episode files."""
+"""Capture: a rig file to running devices, the host clock, recorder, live view and review."""

@@ -39,7 +39,6 @@ class FaultWindow:
     state: str = ""
     message: str = ""
     corrupt: int = 0
-    gaps: int = 0
     open: bool = True
     dirty: bool = field(default=True, repr=False, compare=False)
 
@@ -68,9 +67,7 @@ class FaultWindow:
         return f"{self.stream}: {self.message} ({self.lost} samples not written, {when})"
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            k: v for k, v in dataclasses.asdict(self).items() if k not in ("dirty", "open", "gaps")
-        }
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("dirty", "open")}
 
     def to_message(self) -> Any:
         m = FaultWindowMsg(
@@ -134,12 +131,12 @@ class Faults:
     def samples(self, stream: str, lost: int, start: int, end: int, message: str) -> None:
         w = self._open.get(("samples", stream))
         if w is not None and start - w.end_ns <= MERGE_NS:
-            w.end_ns, w.lost, w.gaps, w.dirty = max(w.end_ns, end), w.lost + lost, w.gaps + 1, True
+            w.end_ns, w.lost, w.dirty = max(w.end_ns, end), w.lost + lost, True
             w.message = w.message or message
             return
         if w is not None:
             self.close(w, w.end_ns)
-        self._new(stream, "samples", start, end, lost=lost, message=message, gaps=1)
+        self._new(stream, "samples", start, end, lost=lost, message=message)
 
     def device(self, stream: str, state: str, message: str, now: int) -> None:
         w = self._open.get(("device", stream))

@@ -1,6 +1,6 @@
 """Episode messages -> Rerun entities, and the blueprint that lays them out.
 
-The live view (`capture/live.py`) and `uvta-review` (`tools/review.py`) both hand the same
+The live view (`capture/live.py`) and `uvta-review` (`capture/review.py`) both hand the same
 protobuf messages (topic, message, capture time) to one `RerunLogger`, so a live capture and
 a reviewed archive show the same entities in the same layout. Time is the `capture_time`
 timeline: each message's estimated capture time, epoch ns.
@@ -54,7 +54,7 @@ _HEAT_STOPS = np.array(
 )
 
 #: Retargeting hook: the 22 exoskeleton angles (rad) and their capture time (ns) -> the 22
-#: Sharpa Wave joint angles (rad), e.g. `capture.retarget.ExoRetargeter`. Drawn at SHARPA_HAND
+#: Sharpa Wave joint angles (rad), e.g. `ik.exo_retarget.ExoRetargeter`. Drawn at SHARPA_HAND
 #: and plotted at SHARPA_JOINTS.
 Retarget = Callable[[np.ndarray, int], np.ndarray]
 

@@ -1,17 +1,18 @@
 """From a rig file to running devices, episode metadata and a recorder.
 
 This is the one place where capture meets concrete drivers; the recorder itself only sees
-`uvta.drivers.base.Device`. The simulated rig (uvta.sim.rig) is opened by name through
-`BUILDERS` and returns the same `RigSession`.
+`uvta.drivers.base.Device`. Rigs built by code rather than a rig file (the simulated rig, or a
+third party's) register themselves in the `uvta.capture` entry-point group and return the same
+`RigSession`; capture looks them up there and knows no more of them.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +45,7 @@ class RigSession:
         self.latency_ns = latency_ns
         self.rig_description = rig_description
         self.rig_text = rig_text
-        # the emulators behind a simulated rig (uvta.sim.rig.SimHandles), None for hardware
+        # what a rig built by code hands back (the simulated rig: its emulators), None for hardware
         self.sim = sim
         self._closers = closers
 
@@ -134,22 +135,26 @@ def _latency(sections: dict[str, Any]) -> dict[str, int]:
     return {name: int(s.latency_us) * 1000 for name, s in sections.items() if s is not None}
 
 
-#: What capture reaches by name, as python-can picks a bus backend from its BACKENDS table:
-#: the simulated world lives above capture (uvta.sim), so capture names it, never imports it.
-BUILDERS = {
-    "sim": ("uvta.sim.rig", "open_sim_rig"),  # (seed) -> RigSession
-    "robot_episodes": ("uvta.sim.robot_episodes", "record_robot_episodes"),  # (args) -> rc
-}
+#: Where other packages register rigs and recording modes (pyproject.toml's entry points), as
+#: pytest finds its plugins: "sim" -> (seed) -> RigSession, "robot_episodes" -> (args) -> rc.
+GROUP = "uvta.capture"
 
 
 def named(name: str) -> Callable[..., Any]:
-    """The callable `BUILDERS` names, imported on first use."""
-    module, attr = BUILDERS[name]
-    return getattr(importlib.import_module(module), attr)
+    """What is registered as `name` in the `uvta.capture` entry-point group, loaded now."""
+    for ep in entry_points(group=GROUP):
+        if ep.name == name:
+            return ep.load()
+    raise DeviceError(
+        name,
+        f"entry-point group {GROUP}",
+        "no such rig or mode is installed",
+        "install the package that provides it (for uvta's own: pip install -e .)",
+    )
 
 
 def open_named_rig(name: str, **options: Any) -> RigSession:
-    """Open a rig that is built by name (`BUILDERS`), e.g. the simulated rig."""
+    """Open a rig registered by name (`GROUP`), e.g. the simulated rig."""
     return named(name)(**options)
 
 

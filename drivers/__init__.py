@@ -1,4 +1,5 @@
-"""Rig device drivers, one module per device, each with its wire-protocol emulator beside it."""
+"""Rig device drivers, one module per device kind (its wire codec beside it), all speaking the
+vocabulary of `base`; their emulators live with the simulated rig."""
 
 from uvta.drivers.base import (
     CameraFrame,

@@ -107,10 +107,6 @@ class Problem:
         """0.5 * |r|^2."""
         return 0.5 * ca.sumsqr(self.residual)
 
-    def residual_function(self) -> ca.Function:
-        """Function (q, p) -> r."""
-        return ca.Function("ik_residual", [self.q, self.p], [self.residual], ["q", "p"], ["r"])
-
 
 def pack_params(
     tips: np.ndarray,

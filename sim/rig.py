@@ -176,5 +176,5 @@ def simulated_calibration() -> RigCalibration:
 
 
 def open_sim_rig(seed: int = 0, options: SimOptions | None = None) -> RigSession:
-    """The simulated rig by name (capture's `BUILDERS`): default options and a seed."""
+    """The simulated rig by name (the `uvta.capture` entry point): default options and a seed."""
     return open_sim(options or SimOptions(seed=seed))

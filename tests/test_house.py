@@ -43,6 +43,18 @@ def _imports(path: Path) -> set[str]:
     return found
 
 
+def _named(path: Path, modules: set[str]) -> set[str]:
+    """Modules a string in the file names whole ("uvta.sim.rig", "uvta.sim.rig:open"): an
+    import by name (importlib, a table of module names) that no import statement shows.
+    Package names alone do not count: metadata records share them ("uvta.calibration")."""
+    strings = (
+        node.value.split(":")[0]
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Constant) and isinstance(node.value, str)
+    )
+    return {s for s in strings if s in modules and s.count(".") >= 2}
+
+
 def _room(module: str) -> str:
     parts = module.split(".")
     if len(parts) >= 2 and ".".join(parts[:2]) in ORDER:
@@ -50,14 +62,19 @@ def _room(module: str) -> str:
     return "uvta"
 
 
-def _graph() -> dict[str, set[str]]:
+def _graph(by_name: bool = False) -> dict[str, set[str]]:
+    """Module -> the modules it imports (and, `by_name`, the ones it names in a string)."""
     mods = _modules()
-    return {m: {i for i in _imports(p) if i in mods and i != m} for m, p in mods.items()}
+    out = {m: {i for i in _imports(p) if i in mods and i != m} for m, p in mods.items()}
+    if by_name:
+        for m, p in mods.items():
+            out[m] |= _named(p, set(mods)) - {m}
+    return out
 
 
 def test_rooms_import_one_way():
     bad = []
-    for mod, deps in _graph().items():
+    for mod, deps in _graph(by_name=True).items():
         for dep in deps:
             if ORDER.index(_room(dep)) > ORDER.index(_room(mod)):
                 bad.append(f"{mod} -> {dep}")
@@ -69,6 +86,26 @@ def test_drivers_know_only_the_vocabulary():
     allowed = ("uvta.drivers", "uvta.hand", "uvta.tomlsection")
     bad = [f"{m} -> {d}" for m, deps in _graph().items() if m.startswith("uvta.drivers")
            for d in deps if not d.startswith(allowed)]  # fmt: skip
+    assert not bad, bad
+
+
+def test_a_module_named_in_a_string_counts_as_imported(tmp_path):
+    """The house test sees an upward import by name, e.g. a table handing importlib
+    "uvta.sim.rig", as it sees an import statement."""
+    path = tmp_path / "m.py"
+    path.write_text(
+        'TABLE = {"sim": ("uvta.sim.rig", "open"), "ep": "uvta.sim.evaluate:main"}\n'
+        '"""Prose may say uvta.sim.rig."""\nRECORD = "uvta.sim"\n'
+    )
+    modules = {"uvta.sim", "uvta.sim.rig", "uvta.sim.evaluate", "uvta.capture.cli"}
+    assert _named(path, modules) == {"uvta.sim.rig", "uvta.sim.evaluate"}
+
+
+def test_capture_never_names_the_simulator():
+    """The simulated rig reaches capture as a third party's rig would (an entry point), so
+    capture neither imports nor names it, in code or in its docstrings."""
+    bad = [str(p.relative_to(ROOT)) for p in sorted((ROOT / "capture").glob("*.py"))
+           if "uvta.sim" in p.read_text()]  # fmt: skip
     assert not bad, bad
 
 

@@ -17,8 +17,6 @@ The numbers are what they are: the task is not tuned to order them.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -27,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from study import study_args, study_config, study_parser
 
 from uvta.sim.evaluate import (
     EvalOptions,
@@ -35,7 +34,6 @@ from uvta.sim.evaluate import (
     wilson_interval,
     write_table,
 )
-from uvta.training.config import load_config
 from uvta.training.train import ABLATIONS, TrainOptions, train
 
 _ORDER = (
@@ -50,18 +48,10 @@ _ORDER = (
 
 def main(argv: list[str] | None = None) -> int:
     """Train every variant for every seed and print the table."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--archives", nargs="+", type=Path, required=True)
-    p.add_argument("--task", default="liquid_transfer")
-    p.add_argument("--config", default="tiny")
-    p.add_argument("--epochs", type=int, default=6)
-    p.add_argument("--lr", type=float, help="override the config's learning rate")
-    p.add_argument("--batch-size", type=int, help="override the config's batch size")
-    p.add_argument("--seeds", type=int, default=3)
+    p = study_parser(__doc__, "ablations.json", holdout=6)
     p.add_argument(
         "--first-seed", type=int, default=0, help="seeds run are first..first+seeds-1 (0)"
     )
-    p.add_argument("--holdout", type=int, default=6, help="held-out robot episodes (6)")
     p.add_argument("--variants", default=",".join(_ORDER), help="comma-separated ablations")
     p.add_argument(
         "--single-seed",
@@ -70,27 +60,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--eval-frames", type=int, default=512)
-    p.add_argument("--cache", type=Path, help="processed-episode cache")
-    p.add_argument(
-        "--report", type=Path, default=Path("ablations.json"), help="runs as JSON, after each run"
-    )
-    p.add_argument("--force", action="store_true", help="replace an existing --report")
     p.add_argument("--eval", type=int, default=0, help="closed-loop rollouts per policy (0)")
-    p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
     p.add_argument(
         "--eval-out",
         type=Path,
         help="keep each policy's rollout episodes and rollouts.csv (for uvta-score) here",
     )
-    args = p.parse_args(argv)
-    if args.report.exists() and not args.force:
-        p.error(f"{args.report} exists; give another --report or --force to replace it")
+    args = study_args(p, argv)
     width, height = (int(v) for v in args.camera.lower().split("x"))
     if args.threads:
         torch.set_num_threads(args.threads)
-    base = load_config(args.config)
-    overrides = {k: v for k, v in (("lr", args.lr), ("batch_size", args.batch_size)) if v}
-    base = dataclasses.replace(base, train=dataclasses.replace(base.train, **overrides))
+    base = study_config(args)
     variants = [v for v in args.variants.split(",") if v]
     unknown = [v for v in variants if v not in ABLATIONS]
     if unknown:
@@ -102,12 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             for seed in range(
                 args.first_seed, args.first_seed + (1 if v in single else args.seeds)
             ):
-                cfg = dataclasses.replace(
-                    base,
-                    train=dataclasses.replace(
-                        base.train, seed=seed, epochs=args.epochs, checkpoint_every=args.epochs
-                    ),
-                )
+                cfg = base.with_train(seed=seed, epochs=args.epochs, checkpoint_every=args.epochs)
                 t0 = time.monotonic()
                 result = train(
                     TrainOptions(

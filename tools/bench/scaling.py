@@ -12,8 +12,6 @@ action error beside it, and writes every run to --report as JSON.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -21,11 +19,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from study import study_args, study_config, study_parser
 
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, open_episode
 from uvta.sim.evaluate import EvalOptions, evaluate, wilson_interval
-from uvta.training.config import load_config
 from uvta.training.train import TrainOptions, train
 
 SHARES = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -45,42 +43,21 @@ def count_human(roots: list[Path], task: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Train and evaluate one policy per (share, seed) and print the curve."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--archives", nargs="+", type=Path, required=True)
-    p.add_argument("--task", default="liquid_transfer")
-    p.add_argument("--config", default="tiny")
-    p.add_argument("--epochs", type=int, default=6)
-    p.add_argument("--lr", type=float, help="override the config's learning rate")
-    p.add_argument("--batch-size", type=int, help="override the config's batch size")
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--holdout", type=int, default=2, help="held-out robot episodes (2)")
+    p = study_parser(__doc__, "scaling.json", holdout=2)
     p.add_argument("--eval", type=int, default=20, help="closed-loop rollouts per policy (20)")
-    p.add_argument("--camera", default="640x480", help="eval camera WxH: the archives' size")
-    p.add_argument("--cache", type=Path, help="processed-episode cache")
-    p.add_argument(
-        "--report", type=Path, default=Path("scaling.json"), help="runs as JSON, after each run"
-    )
-    p.add_argument("--force", action="store_true", help="replace an existing --report")
-    args = p.parse_args(argv)
-    if args.report.exists() and not args.force:
-        p.error(f"{args.report} exists; give another --report or --force to replace it")
+    args = study_args(p, argv)
     width, height = (int(v) for v in args.camera.lower().split("x"))
     available = count_human(args.archives, args.task)
     if available == 0:
         print(f"scaling: no human {args.task} episodes under the archives", file=sys.stderr)
         return 2
-    base = load_config(args.config)
-    overrides = {k: v for k, v in (("lr", args.lr), ("batch_size", args.batch_size)) if v}
-    base = dataclasses.replace(base, train=dataclasses.replace(base.train, **overrides))
+    base = study_config(args)
     runs: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="uvta-scaling-") as tmp:
         for share in SHARES:
             n_human = round(share * available)
             for seed in range(args.seeds):
-                tcfg = dataclasses.replace(
-                    base.train, seed=seed, epochs=args.epochs, checkpoint_every=args.epochs
-                )
-                cfg = dataclasses.replace(base, train=tcfg)
+                cfg = base.with_train(seed=seed, epochs=args.epochs, checkpoint_every=args.epochs)
                 t0 = time.monotonic()
                 out = Path(tmp) / f"h{n_human}_{seed}"
                 result = train(TrainOptions(
