@@ -26,12 +26,12 @@ from uvta.archive.repair import RepairError, repair_episode
 from uvta.capture.live import LiveView, ViewerError, builder_for, open_live
 from uvta.capture.out_lock import OutLocked, lock_out
 from uvta.capture.recorder import Recorder
-from uvta.capture.retarget import ExoRetargeter
 from uvta.capture.rig import RigFileError, load_rig
 from uvta.capture.setup import RigSession, named, open_named_rig, open_rig
 from uvta.capture.status import StatusLine, print_summary
 from uvta.capture.summary import EpisodeSummary
 from uvta.drivers.base import DeviceError
+from uvta.ik.exo_retarget import ExoRetargeter
 from uvta.rig_calibration import CalibrationError, RigCalibration
 
 _TASK_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")

@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from uvta.archive.schema import PosesInFrame, SharpaJoints
-from uvta.archive.topics import DIAGNOSTICS
+from uvta.archive.topics import DERIVED_METADATA, DIAGNOSTICS, FINGERTIPS, SHARPA_JOINTS
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 from uvta.capture.clock import CaptureClock, ClockConfig
 from uvta.capture.diagnostics import EpisodeDiagnostics
 from uvta.capture.faults import MERGE_NS, Faults, StreamWatch
 from uvta.capture.messages import MessageBuilder
-from uvta.capture.retarget import DERIVED_METADATA, FINGERTIPS, SHARPA_JOINTS, OnlineRetargeter
+from uvta.capture.retarget import OnlineRetargeter
 from uvta.capture.retarget import messages as retarget_messages
 from uvta.capture.summary import EpisodeSummary, StreamStats, build_summary, device_drops
 from uvta.drivers.base import Device, ExoReading, Health, Sample, TrackerPose

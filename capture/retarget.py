@@ -17,53 +17,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uvta.archive.schema import PosesInFrame, SharpaJoints, set_time
+from uvta.archive.topics import FINGERTIPS, SHARPA_JOINTS
 from uvta.drivers.base import ExoReading, Sample
-
-FINGERTIPS = "/hand/fingertips"
-SHARPA_JOINTS = "/hand/sharpa/joints"
-#: channel metadata marking derived topics and what they come from
-DERIVED_METADATA = {"derived": "true", "source": "/exo/encoders"}
-
-
-@dataclass(frozen=True)
-class Retargeted:
-    """One retargeted exo sample, ready to be written."""
-
-    capture_ns: int  # capture time of the exo sample (epoch ns)
-    source_seq: int
-    poses: np.ndarray  # (5, 4, 4) fingertip poses in the palm frame
-    q: np.ndarray  # (22,)
-    status: Any  # ik.SolveStatus
-
-
-class ExoRetargeter:
-    """One stream of exo samples -> fingertip poses -> Sharpa joints, as every retargeting
-    path does it (online, `uvta-retarget`, the live view, training's fallback): fingertip
-    poses (positions and directions) and the capture time since the last solve as the IK's
-    `dt`, so the temporal term and the rate limit see real time."""
-
-    def __init__(self, exo_model: Any, ik: Any) -> None:
-        self.exo = exo_model
-        self.ik = ik
-        self._last_ns: int | None = None
-
-    def reset(self) -> None:
-        """A new stream: the next sample starts cold, not from a stale posture."""
-        self.ik.reset()
-        self._last_ns = None
-
-    def __call__(self, angles: Any, capture_ns: int, seq: int = 0) -> Retargeted:
-        poses = self.exo.fingertip_poses(np.asarray(angles, dtype=float))
-        q = self.ik.solve(poses, dt=frame_dt(self._last_ns, capture_ns))
-        self._last_ns = capture_ns
-        return Retargeted(capture_ns, seq, poses, q, self.ik.status)
+from uvta.ik.exo_retarget import ExoRetargeter, Retargeted
 
 
 class OnlineRetargeter:
@@ -132,17 +93,6 @@ class OnlineRetargeter:
             self._out.append(self._solve(sample.payload.angles, capture_ns, sample.seq))
             self.solved += 1
             self.cpu_s = time.thread_time() - t_cpu
-
-
-MIN_DT_S = 1e-3  # two samples stamped (nearly) alike still count as a millisecond apart
-
-
-def frame_dt(last_ns: int | None, now_ns: int) -> float | None:
-    """Seconds between two solved samples for the IK; None for the first of a stream."""
-    if last_ns is None:
-        return None
-    # Clamped: after a long gap the old posture counts little and the rate limit is loose.
-    return min(max((now_ns - last_ns) * 1e-9, MIN_DT_S), 1.0)
 
 
 def messages(r: Retargeted, joint_names: tuple[str, ...]) -> list[tuple[str, Any]]:

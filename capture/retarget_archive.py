@@ -20,15 +20,10 @@ from pathlib import Path
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError, open_episode
 from uvta.archive.schema import PosesInFrame, SharpaJoints
-from uvta.archive.topics import EXO
+from uvta.archive.topics import DERIVED_METADATA, EXO, FINGERTIPS, SHARPA_JOINTS
 from uvta.archive.writer import EpisodeWriter
-from uvta.capture.retarget import (
-    DERIVED_METADATA,
-    FINGERTIPS,
-    SHARPA_JOINTS,
-    ExoRetargeter,
-    messages,
-)
+from uvta.capture.retarget import messages
+from uvta.ik.exo_retarget import ExoRetargeter
 from uvta.version import software_version
 from uvta.workers import child_of_parent, pool_size
 

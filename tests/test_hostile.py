@@ -289,7 +289,7 @@ def test_ctrl_c_stops_retarget_in_one_line_keeping_finished_files(
     tmp_path: Path, stop_deadline: float
 ) -> None:
     from uvta.archive.reader import open_episode
-    from uvta.capture.retarget import FINGERTIPS
+    from uvta.archive.topics import FINGERTIPS
 
     files = [tmp_path / f"h{i}.mcap" for i in range(3)]
     for f in files:

@@ -32,9 +32,9 @@ from uvta.capture.rerun_log import (
     Rates,
     blueprint,
 )
-from uvta.capture.retarget import ExoRetargeter
 from uvta.capture.viewer import ViewerError, ViewerServer, new_recording, rerun_binary
 from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
+from uvta.ik.exo_retarget import ExoRetargeter
 from uvta.sim.camera_emulator import RenderedSource
 from uvta.sim.rig import simulated_calibration
 from uvta.sim.scene import Scene, matrix_pose

@@ -5,15 +5,11 @@ import time
 import numpy as np
 import pytest
 
-from uvta.capture.retarget import (
-    FINGERTIPS,
-    SHARPA_JOINTS,
-    OnlineRetargeter,
-    frame_dt,
-    messages,
-)
+from uvta.archive.topics import FINGERTIPS, SHARPA_JOINTS
+from uvta.capture.retarget import OnlineRetargeter, messages
 from uvta.drivers.base import ExoReading, Sample
 from uvta.hand import JOINT_LOWER, JOINT_UPPER
+from uvta.ik.exo_retarget import frame_dt
 from uvta.sim.scene import Scene
 
 

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 
 from uvta.archive.reader import open_episode
+from uvta.archive.topics import FINGERTIPS, SHARPA_JOINTS
 from uvta.archive.writer import EpisodeWriter
 from uvta.capture.messages import MessageBuilder
-from uvta.capture.retarget import FINGERTIPS, SHARPA_JOINTS
 from uvta.capture.retarget_archive import main
 from uvta.drivers.base import ExoReading, FsrReading, Sample
 from uvta.hand import JOINT_LOWER, JOINT_UPPER

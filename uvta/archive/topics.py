@@ -18,6 +18,11 @@ FSR = "/tactile/fsr"
 EXO = "/exo/encoders"
 TF = "/tf"
 DIAGNOSTICS = "/diagnostics"
+# Derived from the exo by retargeting (online or `uvta-retarget`), README "Episode files".
+FINGERTIPS = "/hand/fingertips"  # foxglove.PosesInFrame, palm frame
+SHARPA_JOINTS = "/hand/sharpa/joints"  # uvta.SharpaJoints
+#: channel metadata marking derived topics and what they come from
+DERIVED_METADATA = {"derived": "true", "source": EXO}
 
 
 # Robot episodes (README "Robot episodes"): what a teleoperation log converts into.
