@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from uvta.archive.durable import DurableCounts
 from uvta.archive.schema import PosesInFrame, SharpaJoints
 from uvta.archive.topics import DERIVED_METADATA, DIAGNOSTICS, FINGERTIPS, SHARPA_JOINTS
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
 from uvta.capture.clock import CaptureClock, ClockConfig
 from uvta.capture.diagnostics import EpisodeDiagnostics
-from uvta.capture.faults import MERGE_NS, Faults, StreamWatch
+from uvta.capture.fault_watch import FaultWatch
+from uvta.capture.faults import Faults
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.retarget import OnlineRetargeter
 from uvta.capture.retarget import messages as retarget_messages
@@ -39,7 +41,6 @@ _DIAG_INTERVAL_NS = 1_000_000_000
 _IDLE_NS = 100_000_000  # no sample for this long: the writer is not behind anything
 _STOP_WAIT_S = 20.0  # how long stopping an episode waits for a writer that fell behind
 _POLL_NS = 100_000_000  # device health is looked at this often while recording
-_PROBLEM_RECENT_NS = 2_000_000_000  # a device message this recent explains a new loss
 
 
 @dataclass
@@ -52,10 +53,9 @@ class _Open:
     problems: list[str] = field(default_factory=list)
     error: str = ""
     faults: Faults = field(default_factory=Faults)
-    # per durable file offset: the stream counts the file holds up to it
-    durable: dict[int, dict[str, StreamStats]] = field(default_factory=dict)
+    # the stream counts the file holds up to each durable offset (for salvage)
+    durable: DurableCounts[dict[str, StreamStats]] | None = None
     salvaged: dict[str, StreamStats] | None = None  # what the file kept after a write error
-    crc: dict[str, int] = field(default_factory=dict)  # device CRC errors at the last poll
 
 
 class Recorder:
@@ -91,9 +91,7 @@ class Recorder:
         self.sample_errors = 0  # samples the writer failed on (logged, episode degraded)
         self._urgent: _Call | None = None  # work that may not wait for the backlog
         self._urgent_skipped = 0
-        self._watch: dict[str, StreamWatch] = {}
-        self._device_of: dict[str, str] = {}  # sample stream -> device stream
-        self._problem: dict[str, tuple[int, str]] = {}  # device -> (epoch ns, last message)
+        self._faults = FaultWatch(devices)
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -152,15 +150,10 @@ class Recorder:
             self.devices, self.clock_state, health, now - self.epoch_offset_ns
         )
         ep = _Open(writer=writer, start_ns=now, health_at_start=health, diagnostics=diagnostics)
-        ep.crc = {name: h.crc_errors for name, h in health.items()}
-        ep.durable = {offset: {} for offset in writer.durable[-1:]}
-
-        def durable(offset: int) -> None:  # keep the last few: salvage may go back that far
-            ep.durable[offset] = {k: dataclasses.replace(v) for k, v in ep.streams.items()}
-            while len(ep.durable) > 10:
-                del ep.durable[next(iter(ep.durable))]
-
-        writer.on_durable = durable
+        ep.durable = DurableCounts(
+            writer, lambda: {k: dataclasses.replace(v) for k, v in ep.streams.items()}
+        )
+        ep.faults = self._faults.begin(now, health)
         with self._lock:
             self._episode = ep
 
@@ -203,8 +196,9 @@ class Recorder:
             )
             self._urgent_skipped = 0
         if not ep.error:
-            self._poll_devices(ep, time.monotonic_ns())
-            self._silent_at_end(ep)
+            self._faults.poll(self.now_ns())
+            self._faults.silent_at_end(self._last_arrival, self.epoch_offset_ns)
+        self._faults.end()
         ep.faults.close_all(now)
         if not ep.error:
             with contextlib.suppress(EpisodeWriteError):  # a failing file: reported below
@@ -320,7 +314,7 @@ class Recorder:
                 try:
                     if now >= next_poll:
                         next_poll = now + _POLL_NS
-                        self._poll_devices(ep, now)
+                        self._faults.poll(now + self.epoch_offset_ns)
                     if now >= next_diag:
                         self._write_diagnostics(ep, now)
                     ep.writer.maybe_flush()
@@ -342,20 +336,8 @@ class Recorder:
             and isinstance(sample.payload, ExoReading)
         ):
             self.retargeter.submit(sample, capture)
-        watch = self._watch.get(sample.stream)
-        if watch is None:
-            watch = self._watch[sample.stream] = StreamWatch()
-        loss = watch.update(sample.seq, capture)
-        watch.arrival = sample.host_arrival_ns
-        # A gap counts when it reaches into the episode: it ends after its start (the part
-        # before is not the episode's), or after a sample already written into it (one the
-        # writer's queue held from before the start).
-        if (
-            ep is not None
-            and loss is not None
-            and (capture >= ep.start_ns or sample.stream in ep.streams)
-        ):
-            self._lost(ep, sample.stream, loss[0], loss[1], capture)
+        written = ep is not None and sample.stream in ep.streams
+        self._faults.sample(sample.stream, sample.seq, capture, sample.host_arrival_ns, written)
         if ep is None or ep.error:
             if isinstance(sample.payload, TrackerPose):  # keep the /tf state current
                 for _ in self.builder.build(sample, capture):
@@ -411,7 +393,7 @@ class Recorder:
         w = ep.faults.recorder(f"file write failed, recording stopped: {e}", now)
 
         def metadata_at(offset: int) -> dict[str, dict[str, str]]:
-            kept = ep.durable.get(offset, {})
+            kept = ep.durable.at(offset, {}) if ep.durable is not None else {}
             ep.salvaged = kept
             last = max((s.last_ns or 0 for s in kept.values()), default=0) or ep.start_ns
             w.start_ns, w.lost = last, received - sum(s.samples for s in kept.values())
@@ -424,65 +406,6 @@ class Recorder:
             ep.problems.append(f"the file could not be finished ({e2}); run uvta-repair on it")
             log.error("%s", e2)
         ep.faults.reopen(w, now)  # samples arriving from now on are counted into it
-
-    def _device(self, stream: str) -> str:
-        """The device a sample stream comes from ("tracker/wrist" -> "tracker")."""
-        device = self._device_of.get(stream)
-        if device is None:
-            names = {d.stream for d in self.devices}
-            device = stream if stream in names else stream.rsplit("/", 1)[0]
-            self._device_of[stream] = device
-        return device
-
-    def _lost(self, ep: _Open, stream: str, lost: int, before: int, after: int) -> None:
-        t, message = self._problem.get(self._device(stream), (0, ""))
-        recent = message if after - t < _PROBLEM_RECENT_NS else ""
-        if before < ep.start_ns < after and stream not in ep.streams:
-            # a gap across the start: only its part inside the episode counts, shared by time
-            lost = max(1, round(lost * (after - ep.start_ns) / (after - before)))
-            before = ep.start_ns
-        ep.faults.samples(stream, lost, before, after, recent)
-
-    def _poll_devices(self, ep: _Open, now_mono: int) -> None:
-        """Device states and corrupt-frame counts into fault windows; close quiet ones."""
-        now = now_mono + self.epoch_offset_ns
-        for d in self.devices:
-            h = d.health()
-            if h.message:
-                self._problem[d.stream] = (now, h.message)
-            if h.state != "running" or h.message:
-                ep.faults.device(d.stream, h.state, h.message, now)
-            elif (w := ep.faults.get("device", d.stream)) is not None:
-                ep.faults.close(w, now)
-            corrupt = h.crc_errors - ep.crc.get(d.stream, h.crc_errors)
-            ep.crc[d.stream] = h.crc_errors
-            if corrupt > 0:
-                for w in ep.faults.open_windows():
-                    if w.kind == "samples" and self._device(w.stream) == d.stream:
-                        w.corrupt, w.dirty = w.corrupt + corrupt, True
-                        break
-        for w in ep.faults.open_windows():
-            if w.kind == "samples":
-                watch = self._watch.get(w.stream)
-                if watch is not None and watch.capture - w.end_ns > MERGE_NS:
-                    ep.faults.close(w, w.end_ns)
-
-    def _silent_at_end(self, ep: _Open) -> None:
-        """A stream silent when the episode ends is a window to its end: no later sample in
-        the file will show the gap. Only at the end: while recording, a pause in arrivals can
-        be a late burst whose capture times fill it (a tracker child delivering 0.5 s at
-        once), which the gap watch then rightly ignores. Measured in host arrival time against
-        the newest arrival handled, so a writer that is behind flags nothing and no device
-        clock estimate can make another stream look silent."""
-        newest = self._last_arrival + self.epoch_offset_ns
-        for stream, watch in self._watch.items():
-            if self._last_arrival - watch.arrival <= watch.silence_ns:
-                continue
-            start = max(watch.capture, ep.start_ns)
-            if newest > start:  # a window, or one still open from a gap just before widened
-                t, message = self._problem.get(self._device(stream), (0, ""))
-                recent = message if newest - t < _PROBLEM_RECENT_NS else ""
-                ep.faults.samples(stream, 0, start, newest, recent)
 
     def _write_diagnostics(self, ep: _Open, now_mono: int) -> None:
         msg = ep.diagnostics.message(now_mono, self.epoch_offset_ns, ep.faults.take_dirty())
