@@ -50,7 +50,7 @@ def _exo_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.exo_counts()
         return EpisodeWindows(t, counts, windows), ep.input_id
-    from uvta.capture.setup import exo_driver
+    from uvta.capture.devices import exo_driver
 
     s = _rig_section(args.rig, "exo")
     device = DeviceSource(exo_driver(s, calibrated=False), lambda p: np.asarray(p.counts, np.int64))
@@ -121,7 +121,7 @@ def _fsr_source(args: argparse.Namespace) -> tuple[Any, str]:
         ep = Episode(args.episode)
         t, counts = ep.fsr_counts()
         return EpisodeWindows(t, counts, windows), ep.input_id
-    from uvta.capture.setup import fsr_driver
+    from uvta.capture.devices import fsr_driver
 
     s = _rig_section(args.rig, "fsr")
     driver = fsr_driver(s)

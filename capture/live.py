@@ -27,6 +27,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from uvta.capture.devices import KINDS
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.rerun_log import (
     LIVE_RATES,
@@ -48,15 +49,7 @@ from uvta.capture.viewer import (
     spawn_viewer,
     viewer_reachable,
 )
-from uvta.drivers.base import (
-    CameraFrame,
-    Device,
-    ExoReading,
-    FsrReading,
-    Sample,
-    TrackerPose,
-    thread_cpu_seconds,
-)
+from uvta.drivers.base import Device, Sample, TrackerPose, thread_cpu_seconds
 from uvta.rig_calibration import RigCalibration
 
 log = logging.getLogger(__name__)
@@ -116,12 +109,9 @@ class LiveView:
         series = Decimator(rates.series_hz)
         pose = Decimator(rates.transform_hz)
         self._keep_reference = Decimator(self.config.reference_hz).keep
-        self._keep_by_type = {
-            CameraFrame: image.keep,
-            FsrReading: series.keep,
-            ExoReading: series.keep,
-            TrackerPose: pose.keep,
-        }
+        # each device kind is decimated at the rate its registry row names
+        keep = {"image": image.keep, "series": series.keep, "pose": pose.keep}
+        self._keep_by_type = {k.payload: keep[k.live] for k in KINDS.values()}
         # deque.append is atomic and cheap; with maxlen a full queue drops its oldest item.
         self._queue: collections.deque[tuple[Sample, int]] = collections.deque(
             maxlen=self.config.queue_size

@@ -1,27 +1,18 @@
-"""From driver samples to episode messages: what the recorder writes for each sample."""
+"""From driver samples to episode messages: what the recorder writes for each sample.
+
+Each device kind's conversion is its registry row's (capture.devices); the builder keeps the
+state the /tf stream needs across tracker samples.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from uvta.archive.schema import (
-    CompressedImage,
-    ExoSample,
-    FrameTransforms,
-    FsrSample,
-    PoseInFrame,
-    TrackerSample,
-    set_time,
-)
+from uvta.archive.schema import FrameTransforms, PoseInFrame, TrackerSample, set_time
 from uvta.archive.topics import (
     CAMERA,
-    CAMERA_IMAGE,
-    EXO,
-    FSR,
     LIGHTHOUSE,
     TF,
     WORLD,
@@ -32,15 +23,10 @@ from uvta.archive.topics import (
     tracker_pose_topic,
     tracker_raw_topic,
 )
-from uvta.drivers.base import CameraFrame, ExoReading, FsrReading, Sample, TrackerPose
+from uvta.capture.devices import Out, kind_of_payload
+from uvta.drivers.base import Sample, TrackerPose
 
-
-@dataclass(frozen=True)
-class Out:
-    """One message to write."""
-
-    topic: str
-    message: Any
+__all__ = ["MessageBuilder", "Out"]
 
 
 def _pose_matrix(p: TrackerPose) -> np.ndarray:
@@ -75,32 +61,15 @@ class MessageBuilder:
 
     def build(self, sample: Sample, time_ns: int) -> Iterator[Out]:
         """Messages for one sample stamped with its capture time (epoch ns)."""
-        p = sample.payload
-        dev_ns = sample.device_time_ns or 0
-        if isinstance(p, FsrReading):
-            m = FsrSample(seq=sample.seq, device_time_ns=dev_ns, counts=p.counts.tolist())
-            set_time(m.timestamp, time_ns)
-            yield Out(FSR, m)
-        elif isinstance(p, ExoReading):
-            m = ExoSample(
-                seq=sample.seq,
-                device_time_ns=dev_ns,
-                sync_counter=p.sync_counter,
-                angles=p.angles.tolist(),
-                counts=p.counts.tolist(),
-            )
-            set_time(m.timestamp, time_ns)
-            yield Out(EXO, m)
-        elif isinstance(p, CameraFrame):
-            m = CompressedImage(frame_id=CAMERA, data=p.jpeg, format="jpeg")
-            set_time(m.timestamp, time_ns)
-            yield Out(CAMERA_IMAGE, m)
-        elif isinstance(p, TrackerPose):
-            yield from self._tracker(sample, p, time_ns)
-        else:
-            raise TypeError(f"no topic for payload {type(p).__name__} of stream {sample.stream}")
+        kind = kind_of_payload(sample.payload)
+        if kind is None:
+            name = type(sample.payload).__name__
+            raise TypeError(f"no device kind for payload {name} of stream {sample.stream}")
+        yield from kind.messages(self, sample, time_ns)
 
-    def _tracker(self, sample: Sample, p: TrackerPose, time_ns: int) -> Iterator[Out]:
+    def tracker(self, sample: Sample, time_ns: int) -> Iterator[Out]:
+        """A tracker sample's raw and pose messages, and /tf once both trackers are seen."""
+        p: TrackerPose = sample.payload  # type: ignore[assignment]
         raw = TrackerSample(
             seq=sample.seq,
             device_time_ns=sample.device_time_ns or 0,

@@ -27,6 +27,17 @@ TIMELINE = "capture_time"
 
 # Entity paths (the blueprint below points at them).
 IMAGE = "camera/image"
+_CAMERA_TOPIC = re.compile(r"/camera/([^/]+)/image")
+
+
+def _image_entity(topic: str) -> str | None:
+    """The entity of a camera's images: the wrist camera's IMAGE, another its own."""
+    if topic == CAMERA_IMAGE:
+        return IMAGE
+    m = _CAMERA_TOPIC.fullmatch(topic)
+    return f"cameras/{m.group(1)}/image" if m else None
+
+
 HEATMAP = "tactile/fingertips"
 HEATMAP_LABELS = "tactile/fingertips/names"
 TAXELS = "tactile/taxels"
@@ -310,11 +321,13 @@ class RerunLogger:
             self._fsr(message, time_ns)
         elif topic == EXO:
             self._exo(message, time_ns)
-        elif topic == CAMERA_IMAGE:
+        elif (entity := _image_entity(topic)) is not None:
             if self._image.keep(topic, time_ns):
                 self.at_time(_stamp(message.timestamp, time_ns))
                 media = "image/jpeg" if message.format.lower() in ("jpeg", "jpg") else None
-                self.rec.log(IMAGE, rr.EncodedImage(contents=bytes(message.data), media_type=media))
+                self.rec.log(
+                    entity, rr.EncodedImage(contents=bytes(message.data), media_type=media)
+                )
                 self.logged += 1
         elif topic == TF:
             if self._transform.keep(topic, time_ns):

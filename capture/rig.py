@@ -1,16 +1,38 @@
 """The rig file: TOML -> typed sections, with errors that name the key and its line.
 
-A missing section disables that device. Unknown keys and wrong types are errors, not
-warnings: a typo in a lab's rig file must not silently record with defaults.
+Which sections there are is the device registry's (capture.devices): one per device kind,
+`[camera.NAME]` for each named camera (a bare `[camera]` is the wrist camera). A missing
+section disables that device. Unknown keys and wrong types are errors, not warnings: a typo
+in a lab's rig file must not silently record with defaults.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from uvta.capture.devices import (
+    KINDS,
+    CameraSection,
+    ExoSection,
+    FsrSection,
+    TrackersSection,
+    kind_named,
+)
 from uvta.tomlsection import line_of, section, tomllib
+
+__all__ = [
+    "CameraSection",
+    "ExoSection",
+    "FsrSection",
+    "Rig",
+    "RigFileError",
+    "TrackersSection",
+    "load_rig",
+    "parse_rig",
+]
 
 
 class RigFileError(ValueError):
@@ -18,74 +40,45 @@ class RigFileError(ValueError):
 
 
 @dataclass(frozen=True)
-class FsrSection:
-    """[fsr]: the fingertip FSR board. port: any pyserial URL or device path."""
-
-    port: str = "/dev/ttyACM0"
-    rate_hz: int = 1000
-    baudrate: int = 2_000_000
-    latency_us: int = 0  # constant USB delivery latency, from calibration
-
-
-@dataclass(frozen=True)
-class ExoSection:
-    """[exo]: the exoskeleton encoders, as python-can takes them."""
-
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int = 1_000_000
-    rate_hz: int = 500
-    send_sync: bool = True  # false when the adapter generates SYNC itself
-    calibration: str = ""  # exo calibration TOML (zero offsets, directions)
-    latency_us: int = 0
-
-
-@dataclass(frozen=True)
-class CameraSection:
-    """[camera]: the wrist fisheye. source: device index, /dev/videoN or a video file."""
-
-    source: int | str = 0
-    width: int = 1280
-    height: int = 800
-    fps: int = 60
-    exposure: int = 100  # V4L2 absolute exposure units (100 us), fixed
-    buffers: int = 8  # V4L2 capture queue: frames the grab thread may fall behind
-    latency_us: int = 0
-
-
-@dataclass(frozen=True)
-class TrackersSection:
-    """[trackers]: the two VIVE trackers, roles by serial number."""
-
-    backend: str = "survive"  # "survive" or "replay"
-    reference_serial: str = ""
-    wrist_serial: str = ""
-    replay_file: str = ""  # for backend = "replay"
-    # libsurvive's own options, passed through, e.g. ["--v", "100"] or its simulator
-    survive_args: list[str] = field(default_factory=list)
-    survive_path: str = ""  # folder holding pysurvive (a `pip install --target` folder)
-    latency_us: int = 0
-
-
-@dataclass(frozen=True)
 class Rig:
-    """The whole rig; None marks a device that is not part of it."""
+    """The whole rig: device stream ("fsr", "camera/scene") -> its section, in registry
+    order; a device that is not part of it is absent."""
 
-    fsr: FsrSection | None = None
-    exo: ExoSection | None = None
-    camera: CameraSection | None = None
-    trackers: TrackersSection | None = None
+    devices: dict[str, Any] = field(default_factory=dict)
     source: str = "<defaults>"  # where it was read from, for messages and metadata
     text: str = field(default="", repr=False)  # the file as read, stored in each episode
 
+    @property
+    def fsr(self) -> FsrSection | None:
+        return self.devices.get("fsr")
+
+    @property
+    def exo(self) -> ExoSection | None:
+        return self.devices.get("exo")
+
+    @property
+    def camera(self) -> CameraSection | None:
+        """The wrist camera."""
+        return self.devices.get(KINDS["camera"].stream())
+
+    @property
+    def cameras(self) -> dict[str, CameraSection]:
+        """Every camera by instance name."""
+        return {k.split("/", 1)[1]: v for k, v in self.devices.items() if k.startswith("camera/")}
+
+    @property
+    def trackers(self) -> TrackersSection | None:
+        return self.devices.get("tracker")
+
 
 _POSITIVE = ("rate_hz", "fps", "width", "height", "bitrate", "buffers")
-_SECTIONS: dict[str, type] = {
-    "fsr": FsrSection,
-    "exo": ExoSection,
-    "camera": CameraSection,
-    "trackers": TrackersSection,
-}
+_INSTANCE = re.compile(r"[a-z][a-z0-9_]{0,31}")
+
+
+def _known() -> str:
+    return ", ".join(
+        f"[{k.name}]" + (f" or [{k.name}.NAME]" if k.named else "") for k in KINDS.values()
+    )
 
 
 def parse_rig(text: str, source: str = "<rig>") -> Rig:
@@ -94,24 +87,50 @@ def parse_rig(text: str, source: str = "<rig>") -> Rig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise RigFileError(f"{source}: not valid TOML: {e}") from None
-    sections: dict[str, Any] = {}
+    found: dict[str, Any] = {}
     for name, body in data.items():
-        cls = _SECTIONS.get(name)
-        if cls is None:
+        kind = kind_named(name)
+        if kind is None or not isinstance(body, dict):
             raise RigFileError(
                 f"{source}:{line_of(text, name) or '?'}: unknown section [{name}]; known "
-                "sections: " + ", ".join(f"[{s}]" for s in _SECTIONS)
+                f"sections: {_known()}"
             )
-        built = section(cls, body, name, error=RigFileError, where=source, text=text)
-        for key in body:
-            value = getattr(built, key)
-            if key.endswith(_POSITIVE) and isinstance(value, int | float) and value <= 0:
+        tables = {k: v for k, v in body.items() if isinstance(v, dict)}
+        if kind.named and tables:
+            if len(tables) != len(body):
                 raise RigFileError(
-                    f"{source}:{line_of(text, name, key) or '?'}: [{name}] {key} must be "
-                    f"positive, got {value}"
+                    f"{source}:{line_of(text, name) or '?'}: [{name}] mixes keys and named "
+                    f"instances; put every key under its [{name}.NAME]"
                 )
-        sections[name] = built
-    return Rig(**sections, source=source, text=text)
+            instances = tables
+        else:
+            instances = {kind.default: body}
+        for instance, keys in instances.items():
+            where = f"{name}.{instance}" if tables else name
+            if kind.named and not _INSTANCE.fullmatch(instance):
+                raise RigFileError(
+                    f"{source}:{line_of(text, where) or '?'}: [{where}]: a {name} name is "
+                    "lower case letters, digits and _ (e.g. [camera.scene])"
+                )
+            stream = kind.stream(instance)
+            if stream in found:
+                raise RigFileError(f"{source}: [{where}] is given twice; keep one")
+            found[stream] = _section(kind.section, keys, where, source, text)
+    order = {k: i for i, k in enumerate(KINDS)}
+    ranked = sorted(found.items(), key=lambda kv: order[kv[0].split("/", 1)[0]])
+    return Rig(dict(ranked), source=source, text=text)
+
+
+def _section(cls: type, body: dict[str, Any], name: str, source: str, text: str) -> Any:
+    built = section(cls, body, name, error=RigFileError, where=source, text=text)
+    for key in body:
+        value = getattr(built, key)
+        if key.endswith(_POSITIVE) and isinstance(value, int | float) and value <= 0:
+            raise RigFileError(
+                f"{source}:{line_of(text, name, key) or '?'}: [{name}] {key} must be "
+                f"positive, got {value}"
+            )
+    return built
 
 
 def load_rig(path: Path) -> Rig:

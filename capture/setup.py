@@ -13,15 +13,15 @@ import json
 from collections.abc import Callable
 from dataclasses import asdict
 from importlib.metadata import entry_points
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from uvta.archive.writer import EpisodeFileConfig
+from uvta.capture.devices import KINDS, kind_of_stream
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.recorder import Recorder
-from uvta.capture.rig import CameraSection, ExoSection, FsrSection, Rig, TrackersSection
+from uvta.capture.rig import Rig
 from uvta.drivers.base import Device, DeviceError
 from uvta.rig_calibration import RigCalibration
 from uvta.version import software_version
@@ -56,10 +56,10 @@ class RigSession:
     def where(self, stream: str) -> str:
         """A device and where the rig file says it is, e.g. "exo (slcan /dev/ttyACM1)"."""
         section = self.rig_description.get(stream)
-        if not isinstance(section, dict):
+        if not isinstance(section, dict) or stream.split("/", 1)[0] not in KINDS:
             return stream
-        keys = {"fsr": ("port",), "exo": ("interface", "channel"), "camera/wrist": ("source",)}
-        place = " ".join(str(section[k]) for k in keys.get(stream, ("backend",)) if k in section)
+        keys = kind_of_stream(stream).where
+        place = " ".join(str(section[k]) for k in keys if k in section)
         return f"{stream} ({place})" if place else stream
 
     def recorder(
@@ -159,58 +159,21 @@ def open_named_rig(name: str, **options: Any) -> RigSession:
 
 
 def open_rig(rig: Rig) -> RigSession:
-    """Build the devices of a rig file."""
-    devices: list[Device] = []
-    if rig.fsr:
-        devices.append(fsr_driver(rig.fsr))
-    if rig.exo:
-        devices.append(exo_driver(rig.exo))
-    if rig.camera:
-        devices.append(_camera(rig.camera))
-    if rig.trackers:
-        devices.append(_trackers(rig.trackers))
+    """Build the devices of a rig file, one per section (each camera its own)."""
+    devices = [kind_of_stream(stream).open(s, stream) for stream, s in rig.devices.items()]
     if not devices:
         raise DeviceError(
             rig.source,
             "sections",
             "the rig file names no device",
-            "add [fsr], [exo], [camera] and/or [trackers]",
+            "add " + ", ".join(f"[{name}]" for name in KINDS) + " (one or more)",
         )
-    sections = {"fsr": rig.fsr, "exo": rig.exo, "camera/wrist": rig.camera, "tracker": rig.trackers}
     description = {
         "source": rig.source,
         "simulated": False,
-        **{k: asdict(v) for k, v in sections.items() if v is not None},
+        **{stream: asdict(s) for stream, s in rig.devices.items()},
     }
-    return RigSession(devices, [], None, _latency(sections), description, rig.text)
-
-
-def fsr_driver(s: FsrSection) -> Device:
-    """The FSR driver a rig file's [fsr] section describes."""
-    from uvta.drivers.fsr import FsrConfig, FsrDriver
-
-    return FsrDriver(FsrConfig(port=s.port, baudrate=s.baudrate, rate_hz=s.rate_hz))
-
-
-def exo_driver(s: ExoSection, calibrated: bool = True) -> Device:
-    """The exo driver a rig file's [exo] section describes; `calibrated=False` ignores its
-    calibration TOML (calibrating reads the raw counts)."""
-    from uvta.drivers.exo import ExoConfig, ExoDriver
-    from uvta.drivers.exo_codec import ExoCalibration
-
-    use = s.calibration if calibrated else None
-    cal = ExoCalibration.load(use) if use else ExoCalibration()
-    return ExoDriver(
-        ExoConfig(
-            interface=s.interface,
-            channel=s.channel,
-            bitrate=s.bitrate,
-            rate_hz=s.rate_hz,
-            send_sync=s.send_sync,
-            calibration=cal,
-            calibration_source=f"exo TOML {use}" if use else "none",
-        )
-    )
+    return RigSession(devices, [], None, _latency(rig.devices), description, rig.text)
 
 
 def _apply_exo_calibration(
@@ -242,42 +205,3 @@ def _apply_exo_calibration(
         date = section.get("date", "")
         exo.use_calibration(cal, f"{where}" + (f" ({date})" if date else ""))
     description["exo_calibration"] = exo.config.calibration_source
-
-
-def _camera(s: CameraSection) -> Device:
-    from uvta.drivers.camera import FisheyeCamera, V4L2Source
-
-    src = s.source
-    if isinstance(src, int) or str(src).startswith("/dev/"):
-        source = V4L2Source(src, s.width, s.height, s.fps, s.exposure, s.buffers)
-        return FisheyeCamera(source, nominal_fps=s.fps)
-    from uvta.drivers.video_file import VideoFileSource
-
-    if not Path(src).is_file():
-        raise DeviceError(
-            f"camera {src}",
-            "source",
-            "no such video file or device",
-            "give a device index, /dev/videoN or an existing video file",
-        )
-    return FisheyeCamera(VideoFileSource(src), nominal_fps=None)
-
-
-def _trackers(s: TrackersSection) -> Device:
-    from uvta.drivers.tracker import TrackerConfig, open_tracker_source
-
-    if not s.reference_serial or not s.wrist_serial:
-        raise DeviceError(
-            "tracker",
-            "reference_serial/wrist_serial",
-            "both serials are needed",
-            "set them to the serials libsurvive prints (LHR-...)",
-        )
-    config = TrackerConfig(
-        roles={s.reference_serial: "reference", s.wrist_serial: "wrist"},
-        backend=s.backend,
-        replay_path=s.replay_file or None,
-        survive_args=list(s.survive_args),
-        survive_path=s.survive_path or None,
-    )
-    return open_tracker_source(config)

@@ -176,12 +176,12 @@ def test_a_differing_exo_toml_beside_the_rig_calibration_is_one_line(
 
 
 def test_survive_args_are_a_list_of_strings_passed_to_the_tracker_backend() -> None:
-    from uvta.capture.setup import _trackers
+    from uvta.capture.devices import tracker_driver
 
     text = EXAMPLE + 'survive_args = ["--simulator", "--v", "100"]\nsurvive_path = "pkg"\n'
     rig = parse_rig(text, "rig.toml")
     assert rig.trackers.survive_args == ["--simulator", "--v", "100"]
-    source = _trackers(rig.trackers)
+    source = tracker_driver(rig.trackers)
     assert source.config.survive_args == ["--simulator", "--v", "100"]
     assert source.config.survive_path == "pkg"
     bad = EXAMPLE + 'survive_args = ["--v", 100]\n'

@@ -51,7 +51,8 @@ EXPECTED_SCHEMAS: dict[str, str] = {
     ROBOT_HAND_STATE: "uvta.SharpaJoints",
     ROBOT_HAND_COMMAND: "uvta.SharpaJoints",
 }
-_TRACKER_SCHEMAS = (
+_PATTERN_SCHEMAS = (
+    (re.compile(r"/camera/[^/]+/image"), "foxglove.CompressedImage"),  # every named camera
     (re.compile(r"/tracker/[^/]+/pose"), "foxglove.PoseInFrame"),
     (re.compile(r"/tracker/[^/]+/raw"), "uvta.TrackerSample"),
     (re.compile(r"/robot/tactile/[^/]+/deformation"), "foxglove.RawImage"),
@@ -98,7 +99,7 @@ def expected_schema(topic: str) -> str | None:
     """The schema name an episode must use on `topic`, or None for a free topic."""
     if topic in EXPECTED_SCHEMAS:
         return EXPECTED_SCHEMAS[topic]
-    for pattern, name in _TRACKER_SCHEMAS:
+    for pattern, name in _PATTERN_SCHEMAS:
         if pattern.fullmatch(topic):
             return name
     return None

@@ -13,7 +13,13 @@ from uvta.archive.schema import (
     set_time,
 )
 
-CAMERA_IMAGE = "/camera/wrist/image"
+
+def camera_image_topic(name: str) -> str:
+    """`/camera/<name>/image`: foxglove.CompressedImage of one named camera of the rig."""
+    return f"/camera/{name}/image"
+
+
+CAMERA_IMAGE = camera_image_topic("wrist")  # the wrist camera, which training reads
 FSR = "/tactile/fsr"
 EXO = "/exo/encoders"
 TF = "/tf"
