@@ -115,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
     )
+    p.add_argument(
+        "--scene-camera",
+        action="store_true",
+        help="with --sim: add a scene camera (camera/scene, 320x240 at 15 fps) rendered from a "
+        "fixed viewpoint in front of the table",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log driver details")
     return p
 
@@ -133,6 +139,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--port {args.port}: give a TCP port, 1 to 65535")
     if args.robot and not args.sim:
         raise UsageError("--robot writes simulated robot episodes: use it with --sim")
+    if args.scene_camera and (not args.sim or args.robot):
+        raise UsageError("--scene-camera adds a camera to the simulated rig: use it with --sim")
     if args.episodes is not None and args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: must be at least 1")
     if args.duration is None:  # a robot demonstration is over in 8 s; idle frames teach nothing
@@ -305,7 +313,10 @@ def run(args: argparse.Namespace) -> int:
     _repair_unfinished(args.out)
     if args.robot:
         return named("robot_episodes")(args)
-    session = open_named_rig("sim", seed=args.seed) if args.sim else open_rig(load_rig(args.rig))
+    if args.sim:
+        session = open_named_rig("sim", seed=args.seed, scene_camera=args.scene_camera)
+    else:
+        session = open_rig(load_rig(args.rig))
     calibration = _load_calibration(args, session)
     if calibration is None:
         print(

@@ -54,11 +54,12 @@ class RenderedSource(PacedSource):
         start_t: float = 0.0,
         quality: int = 90,
         scene_t0_ns: int | None = None,
+        fixed_pose: np.ndarray | None = None,
         **paced: object,
     ) -> None:
         super().__init__(fps, **paced)  # type: ignore[arg-type]
         self.intrinsics = intrinsics or FisheyeIntrinsics.default(width, height)
-        self.renderer = FisheyeRenderer(scene, self.intrinsics)
+        self.renderer = FisheyeRenderer(scene, self.intrinsics, fixed_pose)
         self.width, self.height = self.intrinsics.width, self.intrinsics.height
         self.start_t = start_t
         self.quality = quality

@@ -117,12 +117,36 @@ def _fixed(px: np.ndarray) -> np.ndarray:
     return np.round(px * (1 << _SHIFT)).astype(np.int32)
 
 
-class FisheyeRenderer:
-    """Draws the wrist camera's view of `scene` at time t as a BGR image."""
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 world pose of a camera optical frame (z forward, y down) at `eye` facing `target`,
+    its image upright (world z up)."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    m[:3, 3] = eye
+    return m
 
-    def __init__(self, scene: Scene, intrinsics: FisheyeIntrinsics | None = None) -> None:
+
+#: The simulated rig's scene camera: fixed on a stand in front of the table, looking at it.
+SCENE_CAMERA_POSE = look_at(np.array([0.6, -0.35, 0.35]), np.array([0.3, 0.0, 0.08]))
+
+
+class FisheyeRenderer:
+    """Draws the wrist camera's view of `scene` at time t as a BGR image (or, with
+    `fixed_pose`, the view of a camera standing still there: a scene camera)."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        intrinsics: FisheyeIntrinsics | None = None,
+        fixed_pose: np.ndarray | None = None,
+    ) -> None:
         self.scene = scene
         self.intrinsics = intrinsics or FisheyeIntrinsics.default()
+        self.fixed_pose = fixed_pose
         self._camera_t_wrist = np.linalg.inv(WRIST_T_CAMERA)
         self._background = self._make_background()
         self._table = self._table_polygon()
@@ -132,6 +156,8 @@ class FisheyeRenderer:
 
     def camera_pose(self, t: float) -> np.ndarray:
         """4x4 pose of the camera (optical frame) in world at time t."""
+        if self.fixed_pose is not None:
+            return self.fixed_pose
         return self.scene.wrist_pose(t) @ WRIST_T_CAMERA
 
     def render(self, t: float) -> np.ndarray:
@@ -262,7 +288,10 @@ class FisheyeRenderer:
     def _finger_items(self, t: float) -> list[tuple[float, Draw]]:
         """One (depth, draw) per phalanx and knuckle-bar link, in the glove colour."""
         pts_w = finger_points(self.scene.joints(t))  # (5, 4, 3) wrist frame
-        pts = self._to_camera(self._camera_t_wrist, pts_w.reshape(-1, 3)).reshape(5, 4, 3)
+        camera_t_wrist = self._camera_t_wrist  # the wrist camera rides on the wrist
+        if self.fixed_pose is not None:  # a camera standing still sees the wrist move
+            camera_t_wrist = np.linalg.inv(self.fixed_pose) @ self.scene.wrist_pose(t)
+        pts = self._to_camera(camera_t_wrist, pts_w.reshape(-1, 3)).reshape(5, 4, 3)
         ends = [(pts[f, k], pts[f, k + 1]) for f in range(5) for k in range(3)]
         ends += [(pts[f, 0], pts[f + 1, 0]) for f in range(1, 4)]  # knuckle bar
         ends = [(a, b) for a, b in ends if a[2] >= _NEAR and b[2] >= _NEAR]

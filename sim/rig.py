@@ -42,10 +42,20 @@ class SimOptions:
     camera_fps: int = 30
     camera_buffers: int = CameraSection.buffers  # the emulated V4L2 queue, as the rig's
     tracker_rate_hz: int = 250
+    # a second camera, "scene": rendered from a fixed viewpoint in front of the table (off: 0)
+    scene_camera_fps: int = 0
+    scene_camera_width: int = 320
+    scene_camera_height: int = 240
     # Constant delivery latencies of the emulated transports, as a latency calibration would
     # measure them (the envelope of arrival - capture): USB bursts, pty, pipe.
     latency_us: dict[str, int] = field(
-        default_factory=lambda: {"fsr": 240, "exo": 0, "camera/wrist": 0, "tracker": 630}
+        default_factory=lambda: {
+            "fsr": 240,
+            "exo": 0,
+            "camera/wrist": 0,
+            "camera/scene": 0,
+            "tracker": 630,
+        }
     )
 
 
@@ -59,6 +69,7 @@ class SimHandles:
     camera: Any  # the camera's PacedSource: .log
     tracker_log: Path  # the tracker child's pose file (uvta.sim.tracker_emulator format)
     scene_t0_ns: int  # host monotonic ns of scene time 0
+    scene_camera: Any = None  # the scene camera's RenderedSource, when there is one
 
     def wait_for_cycle(self, stop: threading.Event, lead_s: float = 0.3) -> None:
         """Wait until just before the scripted demonstration's next cycle, as an operator
@@ -136,6 +147,22 @@ def open_sim(options: SimOptions) -> RigSession:
         else:
             source = VideoFileSource(options.camera, buffers=options.camera_buffers)
         camera = FisheyeCamera(source, nominal_fps=source.fps)
+        scene_source, scene_camera = None, []
+        if options.scene_camera_fps:
+            from uvta.sim.camera_emulator import RenderedSource
+            from uvta.sim.fisheye_render import SCENE_CAMERA_POSE
+            from uvta.sim.scene import Scene
+
+            scene_source = RenderedSource(
+                Scene(SceneConfig(seed=options.seed)),
+                options.scene_camera_width,
+                options.scene_camera_height,
+                options.scene_camera_fps,
+                scene_t0_ns=scene_t0_ns,
+                fixed_pose=SCENE_CAMERA_POSE,
+                buffers=options.camera_buffers,
+            )
+            scene_camera = [FisheyeCamera(scene_source, "camera/scene", scene_source.fps)]
 
         tracker_log = workdir / "tracker-poses.csv"
         trackers = SyntheticChildTrackerSource(
@@ -155,8 +182,8 @@ def open_sim(options: SimOptions) -> RigSession:
         **asdict(options),
     }
     latency = {k: v * 1000 for k, v in options.latency_us.items()}
-    handles = SimHandles(fsr_emu, exo_emu, source, tracker_log, scene_t0_ns)
-    devices: list[Device] = [fsr, exo, camera, trackers]
+    handles = SimHandles(fsr_emu, exo_emu, source, tracker_log, scene_t0_ns, scene_source)
+    devices: list[Device] = [fsr, exo, camera, *scene_camera, trackers]
     return RigSession(
         devices, closers, simulated_calibration(), latency, description, "", sim=handles
     )
@@ -175,6 +202,9 @@ def simulated_calibration() -> RigCalibration:
     )
 
 
-def open_sim_rig(seed: int = 0, options: SimOptions | None = None) -> RigSession:
-    """The simulated rig by name (the `uvta.capture` entry point): default options and a seed."""
-    return open_sim(options or SimOptions(seed=seed))
+def open_sim_rig(
+    seed: int = 0, scene_camera: bool = False, options: SimOptions | None = None
+) -> RigSession:
+    """The simulated rig by name (the `uvta.capture` entry point): default options, a seed
+    and, with `scene_camera`, a scene camera at 15 fps beside the wrist camera."""
+    return open_sim(options or SimOptions(seed=seed, scene_camera_fps=15 if scene_camera else 0))

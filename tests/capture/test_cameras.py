@@ -4,6 +4,7 @@ and a rig of two video files recorded through the real camera driver into one ep
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -96,3 +97,56 @@ def test_two_video_file_cameras_record_two_image_streams_in_one_episode(tmp_path
     assert described["camera/scene"]["source"] == str(tmp_path / "scene.avi")
     diag = [m.message for m in ep.messages(["/diagnostics"])][-1]
     assert {d.name for d in diag.devices} == {"camera/wrist", "camera/scene"}
+
+
+def test_the_simulated_rig_adds_a_scene_camera_from_a_fixed_viewpoint(tmp_path: Path) -> None:
+    import hashlib
+
+    import cv2
+
+    from uvta.sim.rig import SimOptions, open_sim
+
+    session = open_sim(SimOptions(scene_camera_fps=15, exo_transport="virtual"))
+    assert [d.stream for d in session.devices if d.stream.startswith("camera/")] == [
+        "camera/wrist",
+        "camera/scene",
+    ]
+    sim = session.sim
+    rec = session.recorder(session.calibration, retarget=False)
+    try:
+        rec.start()
+        rec.start_episode(tmp_path / "ep.mcap", {"uvta.session": {"task": "t"}})
+        time.sleep(3.0)
+        summary = rec.stop_episode()
+    finally:
+        rec.close()
+        session.close()
+    ep = open_episode(tmp_path / "ep.mcap")
+    scene = [m.message for m in ep.messages([camera_image_topic("scene")])]
+    wrist = [m.message for m in ep.messages([CAMERA_IMAGE])]
+    assert summary.streams["camera/scene"].samples == len(scene) > 20
+    assert len(wrist) > len(scene)  # 30 against 15 frames a second
+    # every scene image is one the scene renderer sent, byte for byte
+    sent = {e.sha1 for e in sim.scene_camera.log if e.delivered}
+    assert {hashlib.sha1(bytes(m.data)).hexdigest() for m in scene} <= sent
+
+    def changed(msgs: list) -> float:  # share of pixels that differ, first frame to last
+        a, b = (
+            cv2.imdecode(np.frombuffer(bytes(m.data), np.uint8), 0) for m in (msgs[0], msgs[-1])
+        )
+        return float((cv2.absdiff(a, b) > 40).mean())
+
+    # standing still, the scene camera sees the room unchanged but for the hand and the cup;
+    # the wrist camera moves with the hand
+    assert changed(scene) < 0.1 < changed(wrist)
+
+
+def test_a_scene_camera_without_the_simulated_rig_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    from uvta.capture.cli import main
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[fsr]\n")
+    argv = ["--task", "t", "--rig", str(rig), "--scene-camera", "--out", str(tmp_path / "o")]
+    assert main(argv) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--scene-camera" in err[0] and "--sim" in err[0]
