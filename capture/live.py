@@ -27,7 +27,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from uvta.capture.devices import KINDS
+from uvta.archive.topics import camera_image_topic
+from uvta.capture.devices import KINDS, camera_instance
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.rerun_log import (
     LIVE_RATES,
@@ -37,6 +38,7 @@ from uvta.capture.rerun_log import (
     RerunLogger,
     Retarget,
     blueprint,
+    other_cameras,
 )
 from uvta.capture.viewer import (
     LOOPBACK,
@@ -301,7 +303,9 @@ def open_live(
                 "or use --live"
             )
     rec = new_recording(f"live-{dt.datetime.now():%Y%m%dT%H%M%S}", "uvta live capture")
-    bp = blueprint(live=True, sharpa=retarget is not None)
+    streams = (d.stream for d in devices if d.stream.startswith("camera/"))
+    cameras = other_cameras(camera_image_topic(camera_instance(s)) for s in streams)
+    bp = blueprint(live=True, sharpa=retarget is not None, cameras=cameras)
     closers: list[Callable[[], None]] = []
     if url:
         connect_viewer(rec, url, bp)

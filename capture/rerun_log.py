@@ -9,7 +9,7 @@ timeline: each message's estimated capture time, epoch ns.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,7 +35,18 @@ def _image_entity(topic: str) -> str | None:
     if topic == CAMERA_IMAGE:
         return IMAGE
     m = _CAMERA_TOPIC.fullmatch(topic)
-    return f"cameras/{m.group(1)}/image" if m else None
+    return camera_entity(m.group(1)) if m else None
+
+
+def camera_entity(name: str) -> str:
+    """Where a named camera other than the wrist camera is drawn."""
+    return f"cameras/{name}/image"
+
+
+def other_cameras(topics: Iterable[str]) -> list[str]:
+    """The names of the cameras besides the wrist one among episode topics."""
+    found = (_CAMERA_TOPIC.fullmatch(t) for t in topics if t != CAMERA_IMAGE)
+    return sorted(m.group(1) for m in found if m)
 
 
 HEATMAP = "tactile/fingertips"
@@ -148,10 +159,11 @@ def heatmap_image(level: np.ndarray) -> np.ndarray:
     return img
 
 
-def blueprint(live: bool, sharpa: bool = False) -> rrb.Blueprint:
+def blueprint(live: bool, sharpa: bool = False, cameras: Sequence[str] = ()) -> rrb.Blueprint:
     """The layout: camera and pressure | 3-D hand and health | time series.
 
-    `live` collapses the time panel; `sharpa` adds the retargeted joints' plot.
+    `live` collapses the time panel; `sharpa` adds the retargeted joints' plot; `cameras`
+    (named cameras besides the wrist one) become tabs beside the wrist camera.
     """
     window = rrb.VisibleTimeRange(
         TIMELINE,
@@ -166,7 +178,12 @@ def blueprint(live: bool, sharpa: bool = False) -> rrb.Blueprint:
 
     layout = rrb.Horizontal(
         rrb.Vertical(
-            rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
+            rrb.Tabs(
+                rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
+                *(rrb.Spatial2DView(origin=camera_entity(n), name=f"{n} camera") for n in cameras),
+            )
+            if cameras
+            else rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
             rrb.Spatial2DView(
                 origin=HEATMAP,
                 name="fingertip pressure (ADC 0-4095)",

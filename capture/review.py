@@ -21,7 +21,7 @@ from uvta import outputs
 from uvta.archive.reader import ArchiveError, Episode, open_episode
 from uvta.archive.writer import MAGIC
 from uvta.capture.episode_table import print_summary
-from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint
+from uvta.capture.rerun_log import REVIEW_RATES, Rates, RerunLogger, blueprint, other_cameras
 from uvta.capture.viewer import (
     LOOPBACK,
     ViewerError,
@@ -149,10 +149,9 @@ def _writable(folder: Path, flag: str) -> None:
 def _save(episodes: list[Episode], target: Path, out: TextIO, force: bool = False) -> None:
     paths = _save_paths(episodes, target, force)
     _writable(paths[0].parent, f"--save {target}")
-    bp = blueprint(live=False)
     for ep, path in zip(episodes, paths, strict=True):
         rec = _recording(ep)
-        rec.save(path, default_blueprint=bp)
+        rec.save(path, default_blueprint=blueprint(live=False, cameras=other_cameras(ep.topics())))
         n = log_episode(ep, rec)
         rec.flush()
         rec.disconnect()
@@ -180,7 +179,9 @@ def _until_interrupted() -> Callable[[], None]:
 
 
 def _view(args: argparse.Namespace, episodes: list[Episode], out: TextIO) -> None:
-    bp = blueprint(live=False)
+    bp = blueprint(
+        live=False, cameras=sorted({c for ep in episodes for c in other_cameras(ep.topics())})
+    )
     if args.url:
         if not viewer_reachable(check_viewer_url(args.url), timeout_s=2.0):
             raise UsageError(

@@ -99,7 +99,9 @@ def test_two_video_file_cameras_record_two_image_streams_in_one_episode(tmp_path
     assert {d.name for d in diag.devices} == {"camera/wrist", "camera/scene"}
 
 
-def test_the_simulated_rig_adds_a_scene_camera_from_a_fixed_viewpoint(tmp_path: Path) -> None:
+def test_the_simulated_rig_adds_a_scene_camera_from_a_fixed_viewpoint(
+    tmp_path: Path, rrd_rows
+) -> None:
     import hashlib
 
     import cv2
@@ -125,7 +127,9 @@ def test_the_simulated_rig_adds_a_scene_camera_from_a_fixed_viewpoint(tmp_path: 
     scene = [m.message for m in ep.messages([camera_image_topic("scene")])]
     wrist = [m.message for m in ep.messages([CAMERA_IMAGE])]
     assert summary.streams["camera/scene"].samples == len(scene) > 20
-    assert len(wrist) > len(scene)  # 30 against 15 frames a second
+    # its own rate: frames 1/15 s apart on its capture times (a late one is lost, not bunched)
+    t = np.array([m.timestamp.ToNanoseconds() for m in scene])
+    assert np.median(np.diff(t)) == pytest.approx(1e9 / 15, rel=0.05)
     # every scene image is one the scene renderer sent, byte for byte
     sent = {e.sha1 for e in sim.scene_camera.log if e.delivered}
     assert {hashlib.sha1(bytes(m.data)).hexdigest() for m in scene} <= sent
@@ -139,6 +143,13 @@ def test_the_simulated_rig_adds_a_scene_camera_from_a_fixed_viewpoint(tmp_path: 
     # standing still, the scene camera sees the room unchanged but for the hand and the cup;
     # the wrist camera moves with the hand
     assert changed(scene) < 0.1 < changed(wrist)
+    # uvta-review draws it as its own entity, every frame (15 fps is under the 30 Hz drawing rate)
+    from uvta.capture import review
+    from uvta.capture.rerun_log import camera_entity
+
+    assert review.main([str(tmp_path / "ep.mcap"), "--save", str(tmp_path / "ep.rrd")]) == 0
+    rows, _ = rrd_rows(tmp_path / "ep.rrd")
+    assert rows[f"/{camera_entity('scene')}"] == len(scene)
 
 
 def test_a_scene_camera_without_the_simulated_rig_is_a_usage_error(tmp_path: Path, capsys) -> None:
