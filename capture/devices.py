@@ -6,18 +6,21 @@ episode message conversion and how the live view decimates it. The rig parser, t
 builder, the message builder and the live view read these rows instead of naming kinds, in
 the manner of python-can's interface table: a driver is imported only when a rig uses it.
 
-Adding a kind is a driver module plus one `register(DeviceKind(...))`. A kind with `named`
-instances (the camera) is written `[camera.wrist]`, `[camera.scene]`, ...; its bare section
-(`[camera]`) is the `default` instance, and each instance is its own device stream
-("camera/scene") and topic (`/camera/scene/image`).
+Adding a kind is a driver module plus one `register(DeviceKind(...))`; a package of its own
+makes capture find it by naming that module in its `uvta.devices` entry-point group. A kind
+with `named` instances (the camera) is written `[camera.wrist]`, `[camera.scene]`, ...; its
+bare section (`[camera]`) is the `default` instance, and each instance is its own device
+stream ("camera/scene") and topic (`/camera/scene/image`).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from uvta.archive.schema import CompressedImage, ExoSample, FsrSample, set_time
 from uvta.archive.topics import CAMERA, EXO, FSR, camera_image_topic
@@ -54,7 +57,7 @@ class DeviceKind:
     open: Callable[[Any, str], Device]  # (section, device stream) -> a driver, not started
     payload: type  # what its samples carry (uvta.drivers.base)
     messages: ToMessages
-    live: str = "series"  # the live view's rate for it: "image", "series" or "pose"
+    live: Literal["image", "series", "pose"] = "series"  # the live view's rate for it
     where: tuple[str, ...] = ()  # section keys that say where the device is (status lines)
     named: bool = False  # instances by name: [camera.wrist], [camera.scene]
     default: str = ""  # with `named`: the instance a bare section is ("wrist")
@@ -67,6 +70,9 @@ class DeviceKind:
 
 
 KINDS: dict[str, DeviceKind] = {}
+_BY_PAYLOAD: dict[type, DeviceKind] = {}  # payload type -> kind, filled as samples come
+PLUGINS = "uvta.devices"  # the entry-point group other packages' device modules are named in
+log = logging.getLogger(__name__)
 
 
 def register(kind: DeviceKind) -> DeviceKind:
@@ -76,6 +82,7 @@ def register(kind: DeviceKind) -> DeviceKind:
     if {kind.name, *kind.aliases} & taken or any(k.payload is kind.payload for k in others):
         raise ValueError(f"device kind {kind.name}: its name or payload is another kind's")
     KINDS[kind.name] = kind
+    _BY_PAYLOAD.clear()
     return kind
 
 
@@ -91,7 +98,22 @@ def kind_of_stream(stream: str) -> DeviceKind:
 
 def kind_of_payload(payload: Any) -> DeviceKind | None:
     """The kind whose samples carry this payload."""
-    return next((k for k in KINDS.values() if isinstance(payload, k.payload)), None)
+    kind = _BY_PAYLOAD.get(type(payload))
+    if kind is None:
+        kind = next((k for k in KINDS.values() if isinstance(payload, k.payload)), None)
+        if kind is not None:
+            _BY_PAYLOAD[type(payload)] = kind
+    return kind
+
+
+def load_plugins() -> None:
+    """Import the device modules other packages name in the `uvta.devices` entry-point group
+    (each registers its kinds); one that fails to import is left out, with a warning."""
+    for ep in entry_points(group=PLUGINS):
+        try:
+            ep.load()
+        except Exception as e:  # a broken add-on must not stop the rig's other devices
+            log.warning("device kind %s (%s) not loaded: %s", ep.name, ep.value, e)
 
 
 # -- the rig file's sections ----------------------------------------------------------------
@@ -277,3 +299,4 @@ register(
         where=("backend",), aliases=("trackers",),
     )
 )  # fmt: skip
+load_plugins()

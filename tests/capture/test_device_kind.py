@@ -135,3 +135,42 @@ def test_an_unregistered_kind_is_an_unknown_section() -> None:
 def test_a_kind_may_not_take_another_kinds_name(thermo) -> None:
     with pytest.raises(ValueError, match="another kind's"):
         register(DeviceKind("camera", ThermoSection, ThermoDriver, ThermoReading, thermo_messages))
+
+
+PLUGIN = """
+from dataclasses import dataclass
+
+from uvta.capture.devices import DeviceKind, register
+
+
+@dataclass(frozen=True)
+class HygroSection:
+    port: int = 9871
+    latency_us: int = 0
+
+
+@dataclass(frozen=True)
+class HygroReading:
+    percent: float
+
+
+register(DeviceKind("hygro", HygroSection, lambda s, st: None, HygroReading, lambda *a: iter(())))
+"""
+
+
+def test_a_package_registers_its_kind_through_the_entry_point_group(tmp_path, monkeypatch) -> None:
+    """As pytest finds its plugins: an installed distribution names its device module in the
+    `uvta.devices` group, and capture imports it; the rig file then has its section."""
+    from uvta.capture.devices import PLUGINS, load_plugins
+
+    (tmp_path / "uvta_hygro.py").write_text(PLUGIN)
+    info = tmp_path / "uvta_hygro-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: uvta-hygro\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{PLUGINS}]\nhygro = uvta_hygro\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        load_plugins()
+        assert parse_rig("[hygro]\nport = 5\n").devices["hygro"].port == 5
+    finally:
+        KINDS.pop("hygro", None)
