@@ -1,26 +1,27 @@
 """From a rig file to running devices, episode metadata and a recorder.
 
 This is the one place where capture meets concrete drivers; the recorder itself only sees
-`uvta.drivers.base.Device`. The simulated rig (uvta.sim.rig) is opened by name through
-`BUILDERS` and returns the same `RigSession`.
+`uvta.drivers.base.Device`. Rigs built by code rather than a rig file (the simulated rig, or a
+third party's) register themselves in the `uvta.capture` entry-point group and return the same
+`RigSession`; capture looks them up there and knows no more of them.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict
-from pathlib import Path
+from importlib.metadata import entry_points
 from typing import Any
 
 import numpy as np
 
 from uvta.archive.writer import EpisodeFileConfig
+from uvta.capture.devices import KINDS, kind_of_stream
 from uvta.capture.messages import MessageBuilder
 from uvta.capture.recorder import Recorder
-from uvta.capture.rig import CameraSection, ExoSection, FsrSection, Rig, TrackersSection
+from uvta.capture.rig import Rig
 from uvta.drivers.base import Device, DeviceError
 from uvta.rig_calibration import RigCalibration
 from uvta.version import software_version
@@ -44,7 +45,7 @@ class RigSession:
         self.latency_ns = latency_ns
         self.rig_description = rig_description
         self.rig_text = rig_text
-        # the emulators behind a simulated rig (uvta.sim.rig.SimHandles), None for hardware
+        # what a rig built by code hands back (the simulated rig: its emulators), None for hardware
         self.sim = sim
         self._closers = closers
 
@@ -55,10 +56,10 @@ class RigSession:
     def where(self, stream: str) -> str:
         """A device and where the rig file says it is, e.g. "exo (slcan /dev/ttyACM1)"."""
         section = self.rig_description.get(stream)
-        if not isinstance(section, dict):
+        if not isinstance(section, dict) or stream.split("/", 1)[0] not in KINDS:
             return stream
-        keys = {"fsr": ("port",), "exo": ("interface", "channel"), "camera/wrist": ("source",)}
-        place = " ".join(str(section[k]) for k in keys.get(stream, ("backend",)) if k in section)
+        keys = kind_of_stream(stream).where
+        place = " ".join(str(section[k]) for k in keys if k in section)
         return f"{stream} ({place})" if place else stream
 
     def recorder(
@@ -134,78 +135,45 @@ def _latency(sections: dict[str, Any]) -> dict[str, int]:
     return {name: int(s.latency_us) * 1000 for name, s in sections.items() if s is not None}
 
 
-#: What capture reaches by name, as python-can picks a bus backend from its BACKENDS table:
-#: the simulated world lives above capture (uvta.sim), so capture names it, never imports it.
-BUILDERS = {
-    "sim": ("uvta.sim.rig", "open_sim_rig"),  # (seed) -> RigSession
-    "robot_episodes": ("uvta.sim.robot_episodes", "record_robot_episodes"),  # (args) -> rc
-}
+#: Where other packages register rigs and recording modes (pyproject.toml's entry points), as
+#: pytest finds its plugins: "sim" -> (seed) -> RigSession, "robot_episodes" -> (args) -> rc.
+GROUP = "uvta.capture"
 
 
 def named(name: str) -> Callable[..., Any]:
-    """The callable `BUILDERS` names, imported on first use."""
-    module, attr = BUILDERS[name]
-    return getattr(importlib.import_module(module), attr)
+    """What is registered as `name` in the `uvta.capture` entry-point group, loaded now."""
+    for ep in entry_points(group=GROUP):
+        if ep.name == name:
+            return ep.load()
+    raise DeviceError(
+        name,
+        f"entry-point group {GROUP}",
+        "no such rig or mode is installed",
+        "install the package that provides it (for uvta's own: pip install -e .)",
+    )
 
 
 def open_named_rig(name: str, **options: Any) -> RigSession:
-    """Open a rig that is built by name (`BUILDERS`), e.g. the simulated rig."""
+    """Open a rig registered by name (`GROUP`), e.g. the simulated rig."""
     return named(name)(**options)
 
 
 def open_rig(rig: Rig) -> RigSession:
-    """Build the devices of a rig file."""
-    devices: list[Device] = []
-    if rig.fsr:
-        devices.append(fsr_driver(rig.fsr))
-    if rig.exo:
-        devices.append(exo_driver(rig.exo))
-    if rig.camera:
-        devices.append(_camera(rig.camera))
-    if rig.trackers:
-        devices.append(_trackers(rig.trackers))
+    """Build the devices of a rig file, one per section (each camera its own)."""
+    devices = [kind_of_stream(stream).open(s, stream) for stream, s in rig.devices.items()]
     if not devices:
         raise DeviceError(
             rig.source,
             "sections",
             "the rig file names no device",
-            "add [fsr], [exo], [camera] and/or [trackers]",
+            "add " + ", ".join(f"[{name}]" for name in KINDS) + " (one or more)",
         )
-    sections = {"fsr": rig.fsr, "exo": rig.exo, "camera/wrist": rig.camera, "tracker": rig.trackers}
     description = {
         "source": rig.source,
         "simulated": False,
-        **{k: asdict(v) for k, v in sections.items() if v is not None},
+        **{stream: asdict(s) for stream, s in rig.devices.items()},
     }
-    return RigSession(devices, [], None, _latency(sections), description, rig.text)
-
-
-def fsr_driver(s: FsrSection) -> Device:
-    """The FSR driver a rig file's [fsr] section describes."""
-    from uvta.drivers.fsr import FsrConfig, FsrDriver
-
-    return FsrDriver(FsrConfig(port=s.port, baudrate=s.baudrate, rate_hz=s.rate_hz))
-
-
-def exo_driver(s: ExoSection, calibrated: bool = True) -> Device:
-    """The exo driver a rig file's [exo] section describes; `calibrated=False` ignores its
-    calibration TOML (calibrating reads the raw counts)."""
-    from uvta.drivers.exo import ExoConfig, ExoDriver
-    from uvta.drivers.exo_codec import ExoCalibration
-
-    use = s.calibration if calibrated else None
-    cal = ExoCalibration.load(use) if use else ExoCalibration()
-    return ExoDriver(
-        ExoConfig(
-            interface=s.interface,
-            channel=s.channel,
-            bitrate=s.bitrate,
-            rate_hz=s.rate_hz,
-            send_sync=s.send_sync,
-            calibration=cal,
-            calibration_source=f"exo TOML {use}" if use else "none",
-        )
-    )
+    return RigSession(devices, [], None, _latency(rig.devices), description, rig.text)
 
 
 def _apply_exo_calibration(
@@ -237,42 +205,3 @@ def _apply_exo_calibration(
         date = section.get("date", "")
         exo.use_calibration(cal, f"{where}" + (f" ({date})" if date else ""))
     description["exo_calibration"] = exo.config.calibration_source
-
-
-def _camera(s: CameraSection) -> Device:
-    from uvta.drivers.camera import FisheyeCamera, V4L2Source
-
-    src = s.source
-    if isinstance(src, int) or str(src).startswith("/dev/"):
-        source = V4L2Source(src, s.width, s.height, s.fps, s.exposure, s.buffers)
-        return FisheyeCamera(source, nominal_fps=s.fps)
-    from uvta.drivers.video_file import VideoFileSource
-
-    if not Path(src).is_file():
-        raise DeviceError(
-            f"camera {src}",
-            "source",
-            "no such video file or device",
-            "give a device index, /dev/videoN or an existing video file",
-        )
-    return FisheyeCamera(VideoFileSource(src), nominal_fps=None)
-
-
-def _trackers(s: TrackersSection) -> Device:
-    from uvta.drivers.tracker import TrackerConfig, open_tracker_source
-
-    if not s.reference_serial or not s.wrist_serial:
-        raise DeviceError(
-            "tracker",
-            "reference_serial/wrist_serial",
-            "both serials are needed",
-            "set them to the serials libsurvive prints (LHR-...)",
-        )
-    config = TrackerConfig(
-        roles={s.reference_serial: "reference", s.wrist_serial: "wrist"},
-        backend=s.backend,
-        replay_path=s.replay_file or None,
-        survive_args=list(s.survive_args),
-        survive_path=s.survive_path or None,
-    )
-    return open_tracker_source(config)
