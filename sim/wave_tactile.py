@@ -52,10 +52,6 @@ class WaveTactileEmulator:
         }
         self._noise = np.random.default_rng([seed, 12])
 
-    def valid_mask(self, finger: str) -> np.ndarray:
-        """Pixels inside the dome's footprint."""
-        return self._valid[finger]
-
     def maps(self, forces: np.ndarray) -> dict[str, np.ndarray]:
         """Finger -> (48, 40) uint8 deformation map for forces (5, 4) in newtons."""
         out = {}

@@ -23,13 +23,14 @@ from uvta.archive.topics import (
     ROBOT_EE_POSE,
     ROBOT_HAND_COMMAND,
     ROBOT_HAND_STATE,
+    SHARPA_JOINTS,
     TF,
     WORLD,
     WRIST,
     robot_deformation_topic,
 )
-from uvta.capture.retarget import SHARPA_JOINTS, ExoRetargeter
 from uvta.hand import FINGERS
+from uvta.ik.exo_retarget import ExoRetargeter
 from uvta.training.vtpm import Vtpm
 
 HUMAN, ROBOT = "human", "robot"
