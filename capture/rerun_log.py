@@ -1,6 +1,6 @@
 """Episode messages -> Rerun entities, and the blueprint that lays them out.
 
-The live view (`capture/live.py`) and `uvta-review` (`tools/review.py`) both hand the same
+The live view (`capture/live.py`) and `uvta-review` (`capture/review.py`) both hand the same
 protobuf messages (topic, message, capture time) to one `RerunLogger`, so a live capture and
 a reviewed archive show the same entities in the same layout. Time is the `capture_time`
 timeline: each message's estimated capture time, epoch ns.
@@ -9,7 +9,7 @@ timeline: each message's estimated capture time, epoch ns.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,6 +27,28 @@ TIMELINE = "capture_time"
 
 # Entity paths (the blueprint below points at them).
 IMAGE = "camera/image"
+_CAMERA_TOPIC = re.compile(r"/camera/([^/]+)/image")
+
+
+def _image_entity(topic: str) -> str | None:
+    """The entity of a camera's images: the wrist camera's IMAGE, another its own."""
+    if topic == CAMERA_IMAGE:
+        return IMAGE
+    m = _CAMERA_TOPIC.fullmatch(topic)
+    return camera_entity(m.group(1)) if m else None
+
+
+def camera_entity(name: str) -> str:
+    """Where a named camera other than the wrist camera is drawn."""
+    return f"cameras/{name}/image"
+
+
+def other_cameras(topics: Iterable[str]) -> list[str]:
+    """The names of the cameras besides the wrist one among episode topics."""
+    found = (_CAMERA_TOPIC.fullmatch(t) for t in topics if t != CAMERA_IMAGE)
+    return sorted(m.group(1) for m in found if m)
+
+
 HEATMAP = "tactile/fingertips"
 HEATMAP_LABELS = "tactile/fingertips/names"
 TAXELS = "tactile/taxels"
@@ -54,7 +76,7 @@ _HEAT_STOPS = np.array(
 )
 
 #: Retargeting hook: the 22 exoskeleton angles (rad) and their capture time (ns) -> the 22
-#: Sharpa Wave joint angles (rad), e.g. `capture.retarget.ExoRetargeter`. Drawn at SHARPA_HAND
+#: Sharpa Wave joint angles (rad), e.g. `ik.exo_retarget.ExoRetargeter`. Drawn at SHARPA_HAND
 #: and plotted at SHARPA_JOINTS.
 Retarget = Callable[[np.ndarray, int], np.ndarray]
 
@@ -137,10 +159,11 @@ def heatmap_image(level: np.ndarray) -> np.ndarray:
     return img
 
 
-def blueprint(live: bool, sharpa: bool = False) -> rrb.Blueprint:
+def blueprint(live: bool, sharpa: bool = False, cameras: Sequence[str] = ()) -> rrb.Blueprint:
     """The layout: camera and pressure | 3-D hand and health | time series.
 
-    `live` collapses the time panel; `sharpa` adds the retargeted joints' plot.
+    `live` collapses the time panel; `sharpa` adds the retargeted joints' plot; `cameras`
+    (named cameras besides the wrist one) become tabs beside the wrist camera.
     """
     window = rrb.VisibleTimeRange(
         TIMELINE,
@@ -155,7 +178,12 @@ def blueprint(live: bool, sharpa: bool = False) -> rrb.Blueprint:
 
     layout = rrb.Horizontal(
         rrb.Vertical(
-            rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
+            rrb.Tabs(
+                rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
+                *(rrb.Spatial2DView(origin=camera_entity(n), name=f"{n} camera") for n in cameras),
+            )
+            if cameras
+            else rrb.Spatial2DView(origin=IMAGE, name="wrist camera"),
             rrb.Spatial2DView(
                 origin=HEATMAP,
                 name="fingertip pressure (ADC 0-4095)",
@@ -310,11 +338,13 @@ class RerunLogger:
             self._fsr(message, time_ns)
         elif topic == EXO:
             self._exo(message, time_ns)
-        elif topic == CAMERA_IMAGE:
+        elif (entity := _image_entity(topic)) is not None:
             if self._image.keep(topic, time_ns):
                 self.at_time(_stamp(message.timestamp, time_ns))
                 media = "image/jpeg" if message.format.lower() in ("jpeg", "jpg") else None
-                self.rec.log(IMAGE, rr.EncodedImage(contents=bytes(message.data), media_type=media))
+                self.rec.log(
+                    entity, rr.EncodedImage(contents=bytes(message.data), media_type=media)
+                )
                 self.logged += 1
         elif topic == TF:
             if self._transform.keep(topic, time_ns):

@@ -13,11 +13,22 @@ from uvta.archive.schema import (
     set_time,
 )
 
-CAMERA_IMAGE = "/camera/wrist/image"
+
+def camera_image_topic(name: str) -> str:
+    """`/camera/<name>/image`: foxglove.CompressedImage of one named camera of the rig."""
+    return f"/camera/{name}/image"
+
+
+CAMERA_IMAGE = camera_image_topic("wrist")  # the wrist camera, which training reads
 FSR = "/tactile/fsr"
 EXO = "/exo/encoders"
 TF = "/tf"
 DIAGNOSTICS = "/diagnostics"
+# Derived from the exo by retargeting (online or `uvta-retarget`), README "Episode files".
+FINGERTIPS = "/hand/fingertips"  # foxglove.PosesInFrame, palm frame
+SHARPA_JOINTS = "/hand/sharpa/joints"  # uvta.SharpaJoints
+#: channel metadata marking derived topics and what they come from
+DERIVED_METADATA = {"derived": "true", "source": EXO}
 
 
 # Robot episodes (README "Robot episodes"): what a teleoperation log converts into.
