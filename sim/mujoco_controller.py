@@ -136,6 +136,10 @@ STALL_M, STALL_RAD = 0.025, np.radians(15.0)  # ... this near its goal: as near 
 #: while the fingers close, the cup is weighed, tipped or set down.
 NOISY_PHASES = frozenset({Phase.REACH, Phase.CARRY})
 CLOSE_S, WEIGH_S, POUR_S, RELEASE_S = 1.0, 0.7, 0.8, 0.5
+#: The phase after each motion phase that ends on arrival (UNTILT and AWAY end the episode).
+FOLLOWING = {Phase.REACH: Phase.APPROACH, Phase.APPROACH: Phase.CLOSE, Phase.LIFT: Phase.WEIGH,
+             Phase.CARRY: Phase.TILT, Phase.TILT: Phase.POUR,
+             Phase.LOWER: Phase.RELEASE}  # fmt: skip
 
 
 def step_towards(current: np.ndarray, goal: np.ndarray, motion: Motion) -> np.ndarray:
@@ -198,6 +202,9 @@ class ScriptedController:
         self.phase_k = 0  # control periods spent in the current phase
         self.k = 0
         self._last = robot.sim.wrist_pose()  # the measured pose one period ago
+        #: The wrist goal of each motion phase; the pour's are added at the decision.
+        self.goals = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted,
+                      Phase.LOWER: self.down, Phase.AWAY: self.away}  # fmt: skip
 
     def _hand(self) -> np.ndarray:
         q = Q_OPEN.copy()
@@ -217,10 +224,10 @@ class ScriptedController:
     def _next(self, phase: Phase) -> None:
         self.phase, self.phase_k = phase, 0
 
-    def _cup_goals(self) -> dict[Phase, np.ndarray]:
-        """Cup poses (world) of the pour: beside the bowl, tipped over it."""
-        assert self.wrist_t_cup is not None
-        held = self.lifted @ self.wrist_t_cup  # the cup as it hangs after the lift
+    def _pour_goals(self, wrist_t_cup: np.ndarray) -> dict[Phase, np.ndarray]:
+        """Wrist goals of the pour (beside the bowl, the cup tipped over it), from the cup
+        poses through the grasp measured at the decision."""
+        held = self.lifted @ wrist_t_cup  # the cup as it hangs after the lift
         bx, by = self.layout.bowl_xy
         tilt = Rotation.from_rotvec([-POUR_ANGLE, 0.0, 0.0]).as_matrix()  # mouth towards +y
         poured = np.eye(4)
@@ -228,16 +235,9 @@ class ScriptedController:
         poured[:3, 3] = np.array([bx, by, BOWL_HEIGHT + 0.08]) - CUP_HEIGHT * tilt[:, 2]
         carry = held.copy()
         carry[:3, 3] = [bx, by - 0.12, BOWL_HEIGHT + 0.06]
-        return {Phase.CARRY: carry, Phase.TILT: poured, Phase.UNTILT: carry}
-
-    def _goal(self) -> np.ndarray:
-        """The wrist goal of the current motion phase."""
-        fixed = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted,
-                 Phase.LOWER: self.down, Phase.AWAY: self.away}  # fmt: skip
-        if self.phase in fixed:
-            return fixed[self.phase]
-        assert self.wrist_t_cup is not None
-        return self._cup_goals()[self.phase] @ np.linalg.inv(self.wrist_t_cup)
+        cup_t_wrist = np.linalg.inv(wrist_t_cup)
+        return {Phase.CARRY: carry @ cup_t_wrist, Phase.TILT: poured @ cup_t_wrist,
+                Phase.UNTILT: carry @ cup_t_wrist}  # fmt: skip
 
     def command(self) -> tuple[np.ndarray, np.ndarray]:
         """The next waypoint (wrist pose, 22 joints) given the robot's state now."""
@@ -263,7 +263,7 @@ class ScriptedController:
         if self.phase is Phase.POUR:
             if held_s >= POUR_S:
                 self._next(Phase.UNTILT)
-            return step_towards(now, self._goal_of(Phase.TILT), MOTIONS[Phase.TILT]), self._hand()
+            return step_towards(now, self.goals[Phase.TILT], MOTIONS[Phase.TILT]), self._hand()
         if self.phase is Phase.RELEASE:
             if self._held is None:
                 self._held = self.closure.copy()
@@ -271,23 +271,17 @@ class ScriptedController:
             if held_s >= RELEASE_S:
                 self._next(Phase.AWAY)
             return step_towards(now, self.down, MOTIONS[Phase.LOWER]), self._hand()
-        motion, goal = MOTIONS[self.phase], self._goal()
-        if arrived(now, goal, motion, last) or held_s >= motion.timeout_s:
-            following = {Phase.REACH: Phase.APPROACH, Phase.APPROACH: Phase.CLOSE,
-                         Phase.LIFT: Phase.WEIGH, Phase.CARRY: Phase.TILT, Phase.TILT: Phase.POUR,
-                         Phase.LOWER: Phase.RELEASE}  # fmt: skip
-            if self.phase in following:
-                self._next(following[self.phase])
+        motion, goal = MOTIONS[self.phase], self.goals[self.phase]
+        done = arrived(now, goal, motion, last) or held_s >= motion.timeout_s
+        if done and self.phase in FOLLOWING:
+            self._next(FOLLOWING[self.phase])
         return step_towards(now, goal, motion), self._hand()
-
-    def _goal_of(self, phase: Phase) -> np.ndarray:
-        assert self.wrist_t_cup is not None
-        return self._cup_goals()[phase] @ np.linalg.inv(self.wrist_t_cup)
 
     def _decide(self, now: np.ndarray) -> None:
         rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
         self.decision = Decision(rise, rise > FULL_RISE)
         self.wrist_t_cup = np.linalg.inv(now) @ self.robot.sim.cup_pose()
+        self.goals |= self._pour_goals(self.wrist_t_cup)
         self._next(Phase.CARRY if self.decision.full else Phase.LOWER)
 
 
