@@ -17,6 +17,12 @@ actions is a function of what it can observe, not of when or where a demonstrati
 Goals are planned in the cup's frame for the carrying phases (the grasp the hand actually
 achieved, measured after the lift, maps cup poses to wrist poses), so a cup gripped a few
 millimetres off still ends up over the bowl.
+
+No pose the demonstrator rests or turns back in is one it passes on the way there: an empty
+cup goes back onto its place turned about its own axis (SET_DOWN_YAW), so the hand that
+lets it go, and then rises above every start (AWAY_Z), is never where the grasp was. A policy
+sees only the present; where "the cup gripped on the table, about to lift" and "... about to
+let go" were one state, it could only guess which came next.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from uvta.hand import FINGER_JOINTS, FINGERS
 from uvta.sim.command_noise import CommandNoise, NoiseInjector
 from uvta.sim.mujoco_model import WRIST_T_PALM
 from uvta.sim.mujoco_robot import SimRobot
-from uvta.sim.mujoco_task import BOWL_HEIGHT, CONTROL_HZ, CUP_HOME, Layout
+from uvta.sim.mujoco_task import BOWL_HEIGHT, CONTROL_HZ, CUP_HOME, START_JITTER, Layout
 from uvta.sim.scene import CUP_HEIGHT
 
 #: Wrist orientation of the side grasp: fingers along world +x, palm facing world +y,
@@ -48,6 +54,8 @@ SQUEEZE = 0.12  # closure added after first touch
 TOUCH_N = 0.2  # a pad "touches" above this deformation force
 LIFT = 0.10  # m
 POUR_ANGLE = 1.9  # rad the cup tilts over the bowl
+SET_DOWN_YAW = 0.6  # rad an empty cup is turned about its axis as it goes back down
+SET_DOWN_Z = 0.004  # m: the cup's base this high over the table (the table stops it)
 #: Token-sum rise (VTPM units) from before to after the lift above which the cup is full
 #: (measured: empty cups read about -9, full ones 70 to 90).
 FULL_RISE = 30.0
@@ -68,6 +76,10 @@ def grasp_pose(cup_xy: np.ndarray) -> np.ndarray:
 #: anywhere in its own (CUP_JITTER): the hand is at least 7 cm behind and above the grasp.
 NOMINAL_START = grasp_pose(CUP_HOME)
 NOMINAL_START[:3, 3] += [-0.10, -0.16, 0.10]
+#: How high the hand retires once it has put an empty cup back: above every start, so the
+#: pose it rests in at the end is one the reach never passes (a policy that sees only the
+#: present cannot tell "done" from "about to start" where the two share a pose).
+AWAY_Z = NOMINAL_START[2, 3] + START_JITTER[2] + 0.04
 
 
 def start_pose(layout: Layout) -> np.ndarray:
@@ -99,9 +111,9 @@ class Phase(Enum):
     TILT = "tilt"  # full: tip it over the bowl
     POUR = "pour"  # full: hold it tipped
     UNTILT = "untilt"  # full: back upright beside the bowl
-    LOWER = "lower"  # empty: the cup back onto the table
+    LOWER = "lower"  # empty: the cup back onto its place, turned about its axis
     RELEASE = "release"  # empty: open the hand
-    AWAY = "away"  # empty: back off
+    AWAY = "away"  # empty: the open hand up above every start
 
 
 @dataclass(frozen=True)
@@ -126,7 +138,7 @@ MOTIONS = {
     Phase.CARRY: Motion(0.45, 1.5, 0.005, np.radians(2.0), 2.0),
     Phase.TILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
     Phase.UNTILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
-    Phase.LOWER: Motion(0.25, 0.8, 0.002, np.radians(1.5), 1.5),
+    Phase.LOWER: Motion(0.25, 1.5, 0.002, np.radians(1.5), 1.5),
     Phase.AWAY: Motion(0.25, 0.8, 0.003, np.radians(1.5), 2.0),
 }
 GAIN = 1.0  # of the remaining way per period, within the speed limits
@@ -187,10 +199,6 @@ class ScriptedController:
         self.pre[:3, 3] += R_GRASP @ WRIST_T_PALM[:3, :3] @ np.array([-0.03, 0.0, -0.03])
         self.lifted = self.grasp.copy()
         self.lifted[2, 3] += LIFT
-        self.down = self.grasp.copy()
-        self.down[2, 3] += 0.004
-        self.away = self.pre.copy()
-        self.away[2, 3] += 0.05
         self.closure = np.zeros(5)
         self.touched = np.full(5, -1.0)
         self.grip_reading: list[float] = []
@@ -202,9 +210,8 @@ class ScriptedController:
         self.phase_k = 0  # control periods spent in the current phase
         self.k = 0
         self._last = robot.sim.wrist_pose()  # the measured pose one period ago
-        #: The wrist goal of each motion phase; the pour's are added at the decision.
-        self.goals = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted,
-                      Phase.LOWER: self.down, Phase.AWAY: self.away}  # fmt: skip
+        #: The wrist goal of each motion phase; those after the lift are added at the decision.
+        self.goals = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted}
 
     def _hand(self) -> np.ndarray:
         q = Q_OPEN.copy()
@@ -224,10 +231,15 @@ class ScriptedController:
     def _next(self, phase: Phase) -> None:
         self.phase, self.phase_k = phase, 0
 
-    def _pour_goals(self, wrist_t_cup: np.ndarray) -> dict[Phase, np.ndarray]:
-        """Wrist goals of the pour (beside the bowl, the cup tipped over it), from the cup
-        poses through the grasp measured at the decision."""
+    def _held_goals(self, wrist_t_cup: np.ndarray) -> dict[Phase, np.ndarray]:
+        """Wrist goals after the decision, from cup poses through the grasp measured then: the
+        pour (beside the bowl, the cup tipped over it) and the put-back (the cup on its place,
+        turned about its axis; then the open hand straight up above every start)."""
         held = self.lifted @ wrist_t_cup  # the cup as it hangs after the lift
+        turn = Rotation.from_rotvec([0.0, 0.0, SET_DOWN_YAW]).as_matrix()
+        set_down = held.copy()
+        set_down[:3, :3] = turn @ held[:3, :3]
+        set_down[2, 3] = SET_DOWN_Z
         bx, by = self.layout.bowl_xy
         tilt = Rotation.from_rotvec([-POUR_ANGLE, 0.0, 0.0]).as_matrix()  # mouth towards +y
         poured = np.eye(4)
@@ -236,8 +248,12 @@ class ScriptedController:
         carry = held.copy()
         carry[:3, 3] = [bx, by - 0.12, BOWL_HEIGHT + 0.06]
         cup_t_wrist = np.linalg.inv(wrist_t_cup)
+        down = set_down @ cup_t_wrist
+        away = down.copy()
+        away[2, 3] = AWAY_Z
         return {Phase.CARRY: carry @ cup_t_wrist, Phase.TILT: poured @ cup_t_wrist,
-                Phase.UNTILT: carry @ cup_t_wrist}  # fmt: skip
+                Phase.UNTILT: carry @ cup_t_wrist, Phase.LOWER: down,
+                Phase.AWAY: away}  # fmt: skip
 
     def command(self) -> tuple[np.ndarray, np.ndarray]:
         """The next waypoint (wrist pose, 22 joints) given the robot's state now."""
@@ -270,7 +286,7 @@ class ScriptedController:
             self.closure = self._held * max(0.0, 1.0 - held_s / RELEASE_S)
             if held_s >= RELEASE_S:
                 self._next(Phase.AWAY)
-            return step_towards(now, self.down, MOTIONS[Phase.LOWER]), self._hand()
+            return step_towards(now, self.goals[Phase.LOWER], MOTIONS[Phase.LOWER]), self._hand()
         motion, goal = MOTIONS[self.phase], self.goals[self.phase]
         done = arrived(now, goal, motion, last) or held_s >= motion.timeout_s
         if done and self.phase in FOLLOWING:
@@ -281,7 +297,7 @@ class ScriptedController:
         rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
         self.decision = Decision(rise, rise > FULL_RISE)
         self.wrist_t_cup = np.linalg.inv(now) @ self.robot.sim.cup_pose()
-        self.goals |= self._pour_goals(self.wrist_t_cup)
+        self.goals |= self._held_goals(self.wrist_t_cup)
         self._next(Phase.CARRY if self.decision.full else Phase.LOWER)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from fractions import Fraction
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from uvta.sim.command_noise import CommandNoise
 from uvta.sim.milestones import score_rollout
@@ -14,7 +15,7 @@ from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 
 SCENES = 8
-DURATION_S = 6.2  # both endings are complete by then (poured by about 5 s, let go by 5.2 s)
+DURATION_S = 6.2  # both endings are complete by then (poured by about 5 s, let go by about 4.6 s)
 
 
 def test_scenes_draw_the_wrist_start_apart_from_the_cup() -> None:
@@ -78,3 +79,27 @@ def test_each_command_is_computed_from_the_measured_pose() -> None:
     lead = [np.linalg.norm(s.wrist_command[:3, 3] - s.wrist[:3, 3]) for s in steps[:-1]]
     assert max(lead) <= 0.5 / 30 + 1e-6  # never more than one period at the reach's speed
     assert ctl.phase is not Phase.REACH  # it got to the pre-grasp all the same
+
+
+def test_the_hand_lets_go_and_rests_where_it_never_was_on_the_way() -> None:
+    # A policy sees only the present: "gripping the cup on the table, about to lift" and
+    # "... about to let go" must not be one state. The empty cup goes back turned about its
+    # axis, so every pose of the let-go is well away (in turn) from every pose of the grasp,
+    # and the hand then rests above every start the scenes draw.
+    robot = SimRobot(render=False)
+    lay = next(Layout.sample(s) for s in range(3000, 3100) if not Layout.sample(s).full)
+    robot.reset(lay, start_pose(lay), Q_OPEN)
+    ctl = ScriptedController(robot)
+    poses: dict[Phase, list[np.ndarray]] = {}
+    for _ in range(round(7.5 * 30)):
+        wrist, q = ctl.command()
+        poses.setdefault(ctl.phase, []).append(robot.last.wrist.copy())
+        robot.step(wrist, q)
+    assert ctl.phase is Phase.AWAY and score_rollout(robot.log).score == Fraction(1)
+    grasp = poses[Phase.APPROACH] + poses[Phase.CLOSE]
+    for pose in poses[Phase.RELEASE]:
+        turn = [Rotation.from_matrix(pose[:3, :3] @ g[:3, :3].T).magnitude() for g in grasp]
+        assert min(turn) > np.radians(20)
+    starts = [start_pose(Layout.sample(s))[2, 3] for s in range(200)]
+    rest = poses[Phase.AWAY][-1]
+    assert rest[2, 3] > max(starts) + 0.02
