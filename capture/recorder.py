@@ -15,9 +15,7 @@ import logging
 import queue
 import threading
 import time
-from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,15 +23,15 @@ from uvta.archive.durable import DurableCounts
 from uvta.archive.schema import PosesInFrame, SharpaJoints
 from uvta.archive.topics import DERIVED_METADATA, DIAGNOSTICS, FINGERTIPS, SHARPA_JOINTS
 from uvta.archive.writer import EpisodeFileConfig, EpisodeWriteError, EpisodeWriter
-from uvta.capture.clock import CaptureClock, ClockConfig
 from uvta.capture.diagnostics import EpisodeDiagnostics
 from uvta.capture.fault_watch import FaultWatch
-from uvta.capture.faults import Faults
 from uvta.capture.messages import MessageBuilder
+from uvta.capture.open_episode import OpenEpisode
 from uvta.capture.retarget import OnlineRetargeter
 from uvta.capture.retarget import messages as retarget_messages
-from uvta.capture.summary import EpisodeSummary, StreamStats, build_summary, device_drops
-from uvta.drivers.base import Device, ExoReading, Health, Sample, TrackerPose
+from uvta.capture.stamping import CaptureStamper
+from uvta.capture.summary import EpisodeSummary, device_drops
+from uvta.drivers.base import Device, ExoReading, Sample, TrackerPose
 
 log = logging.getLogger(__name__)
 
@@ -41,21 +39,6 @@ _DIAG_INTERVAL_NS = 1_000_000_000
 _IDLE_NS = 100_000_000  # no sample for this long: the writer is not behind anything
 _STOP_WAIT_S = 20.0  # how long stopping an episode waits for a writer that fell behind
 _POLL_NS = 100_000_000  # device health is looked at this often while recording
-
-
-@dataclass
-class _Open:
-    writer: EpisodeWriter
-    start_ns: int
-    health_at_start: dict[str, Health]
-    diagnostics: EpisodeDiagnostics
-    streams: dict[str, StreamStats] = field(default_factory=lambda: defaultdict(StreamStats))
-    problems: list[str] = field(default_factory=list)
-    error: str = ""
-    faults: Faults = field(default_factory=Faults)
-    # the stream counts the file holds up to each durable offset (for salvage)
-    durable: DurableCounts[dict[str, StreamStats]] | None = None
-    salvaged: dict[str, StreamStats] | None = None  # what the file kept after a write error
 
 
 class Recorder:
@@ -74,12 +57,11 @@ class Recorder:
         self.retargeter = retargeter  # exo -> Sharpa joints, written as derived channels
         self.builder = builder
         self.file_config = file_config or EpisodeFileConfig()
-        self._latency = latency_ns or {}
-        self._clock_of = {d.stream: d.device_clock for d in devices}
-        self._clocks: dict[str, CaptureClock] = {}
+        self._stamper = CaptureStamper({d.stream: d.device_clock for d in devices},
+                                       latency_ns or {})  # fmt: skip
         self._queue: queue.SimpleQueue[Sample | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
-        self._episode: _Open | None = None
+        self._episode: OpenEpisode | None = None
         self._thread: threading.Thread | None = None
         self._started: list[Device] = []
         self._on_sample = on_sample  # e.g. the live view; must not block
@@ -147,9 +129,11 @@ class Recorder:
             writer.channel(SHARPA_JOINTS, SharpaJoints, DERIVED_METADATA)
         health = {d.stream: d.health() for d in self.devices}
         diagnostics = EpisodeDiagnostics(
-            self.devices, self.clock_state, health, now - self.epoch_offset_ns
+            self.devices, self._stamper.state, health, now - self.epoch_offset_ns
         )
-        ep = _Open(writer=writer, start_ns=now, health_at_start=health, diagnostics=diagnostics)
+        ep = OpenEpisode(
+            writer=writer, start_ns=now, health_at_start=health, diagnostics=diagnostics
+        )
         ep.durable = DurableCounts(
             writer, lambda: {k: dataclasses.replace(v) for k, v in ep.streams.items()}
         )
@@ -203,32 +187,19 @@ class Recorder:
         if not ep.error:
             with contextlib.suppress(EpisodeWriteError):  # a failing file: reported below
                 self._write_diagnostics(ep, time.monotonic_ns())
-        summary = self._summary(ep)
+        summary = ep.summary(self.devices)
         if not ep.error:
             try:
                 ep.writer.add_metadata("uvta.summary", summary.as_metadata())
                 ep.writer.close()
             except EpisodeWriteError as e:
                 self._fail(ep, e)
-                summary = self._summary(ep)
+                summary = ep.summary(self.devices)
         if not ep.writer.closed:  # a file that could not even be salvaged: repair finds it
             ep.writer.abandon()
         with contextlib.suppress(OSError):
             summary.file_bytes = ep.writer.path.stat().st_size
         return summary
-
-    def _summary(self, ep: _Open) -> EpisodeSummary:
-        """The episode's summary so far; after a write error, of what the file kept."""
-        return build_summary(
-            ep.writer.path,
-            ep.start_ns,
-            ep.streams if ep.salvaged is None else ep.salvaged,
-            self.devices,
-            ep.health_at_start,
-            ep.faults.windows,
-            ep.problems,
-            ep.error,
-        )
 
     def episode_drops(self) -> dict[str, int]:
         """Per device, the samples lost in the open episode so far, as its table will count
@@ -256,33 +227,10 @@ class Recorder:
 
     def clock_metadata(self) -> dict[str, str]:
         """How the file's times were made: epoch offset, per-device clock kind and latency."""
-        out = {"epoch_offset_ns": str(self.epoch_offset_ns)}  # epoch ns = monotonic ns + this
-        for stream, kind in sorted(self._clock_of.items()):
-            out[f"device_clock.{stream}"] = kind
-        for stream, ns in sorted(self._latency.items()):
-            out[f"latency_ns.{stream}"] = str(ns)
-        return out
-
-    def clock_state(self, stream: str) -> Any:
-        """The estimator's state for a stream (None before its first sample)."""
-        c = self._clocks.get(stream)
-        return c.state() if c else None
+        # epoch ns = monotonic ns + epoch_offset_ns
+        return {"epoch_offset_ns": str(self.epoch_offset_ns), **self._stamper.metadata()}
 
     # -- the writer thread --------------------------------------------------------------------
-    def capture_time_ns(self, sample: Sample) -> int:
-        """Estimated capture time (host monotonic ns) of one sample."""
-        base = sample.stream.split("/")[0] if sample.stream not in self._clock_of else None
-        kind = self._clock_of.get(sample.stream) or self._clock_of.get(base or "", "device")
-        latency = self._latency.get(sample.stream, self._latency.get(base or "", 0))
-        if sample.device_time_ns is None or kind == "none":
-            return sample.host_arrival_ns - latency
-        if kind == "host":
-            return sample.device_time_ns - latency
-        clock = self._clocks.get(sample.stream)
-        if clock is None:
-            clock = self._clocks[sample.stream] = CaptureClock(ClockConfig(latency_ns=latency))
-        return clock.update(sample.device_time_ns, sample.host_arrival_ns)
-
     def _run(self) -> None:
         t_cpu = time.thread_time()
         next_diag = time.monotonic_ns() + _DIAG_INTERVAL_NS
@@ -325,7 +273,7 @@ class Recorder:
             self.writer_cpu_s = time.thread_time() - t_cpu
 
     def _handle(self, sample: Sample) -> None:
-        capture = self.capture_time_ns(sample) + self.epoch_offset_ns
+        capture = self._stamper.capture_time_ns(sample) + self.epoch_offset_ns
         self._last_arrival = max(self._last_arrival, sample.host_arrival_ns)
         if self._on_sample is not None:
             self._on_sample(sample, capture)
@@ -359,7 +307,7 @@ class Recorder:
         except EpisodeWriteError as e:
             self._fail(ep, e)
 
-    def _write_retargeted(self, ep: _Open | None) -> None:
+    def _write_retargeted(self, ep: OpenEpisode | None) -> None:
         results = self.retargeter.drain()  # type: ignore[union-attr]
         if ep is None or ep.error or not results:
             return
@@ -381,33 +329,10 @@ class Recorder:
         if ep is not None and problem not in ep.problems:
             ep.problems.append(problem)
 
-    def _fail(self, ep: _Open, e: EpisodeWriteError) -> None:
-        """A write failed (disk full): stop writing, finish the file with what reached the
-        disk, and count everything after it as not written."""
-        if ep.error:
-            return
-        ep.error = str(e)
-        now = self.now_ns()
-        log.error("%s: recording to this file stopped", e)
-        received = sum(s.samples for s in ep.streams.values())
-        w = ep.faults.recorder(f"file write failed, recording stopped: {e}", now)
+    def _fail(self, ep: OpenEpisode, e: EpisodeWriteError) -> None:
+        ep.fail(e, self.now_ns(), self.devices)
 
-        def metadata_at(offset: int) -> dict[str, dict[str, str]]:
-            kept = ep.durable.at(offset, {}) if ep.durable is not None else {}
-            ep.salvaged = kept
-            last = max((s.last_ns or 0 for s in kept.values()), default=0) or ep.start_ns
-            w.start_ns, w.lost = last, received - sum(s.samples for s in kept.values())
-            ep.faults.close_all(now)
-            return {"uvta.summary": self._summary(ep).as_metadata()}
-
-        try:
-            ep.writer.salvage(metadata_at)
-        except EpisodeWriteError as e2:
-            ep.problems.append(f"the file could not be finished ({e2}); run uvta-repair on it")
-            log.error("%s", e2)
-        ep.faults.reopen(w, now)  # samples arriving from now on are counted into it
-
-    def _write_diagnostics(self, ep: _Open, now_mono: int) -> None:
+    def _write_diagnostics(self, ep: OpenEpisode, now_mono: int) -> None:
         msg = ep.diagnostics.message(now_mono, self.epoch_offset_ns, ep.faults.take_dirty())
         # Logged at the arrival time the writer has reached: a writer running behind must not
         # stamp them ahead of the samples still queued, which the never-decreasing log_time

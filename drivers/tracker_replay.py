@@ -46,8 +46,9 @@ class PoseFileWriter:
         self._file = open(path, "a", newline="", encoding="utf-8")  # noqa: SIM115
         self._csv = csv.writer(self._file, lineterminator="\n")
         self._lock = threading.Lock()
-        if new:
+        if new:  # on disk at once: a file with no row yet still reads as a pose file
             self._csv.writerow(POSE_FILE_COLUMNS)
+            self._file.flush()
 
     def write(self, t_ns: int, serial: str, position: Any, quaternion: Any, tracking: bool) -> None:
         """Append one pose."""

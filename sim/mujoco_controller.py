@@ -155,18 +155,25 @@ FOLLOWING = {Phase.REACH: Phase.APPROACH, Phase.APPROACH: Phase.CLOSE, Phase.LIF
 
 
 def step_towards(current: np.ndarray, goal: np.ndarray, motion: Motion) -> np.ndarray:
-    """The pose one control period from `current` towards `goal` (both 4 x 4, world)."""
+    """The pose one control period from `current` towards `goal` (both 4 x 4, world).
+
+    Position and turn cover the same share of the way left (the smaller of what the speed
+    and the turn limit allow), so the wrist arrives in both at once and every period of a
+    motion turns, not only its first few: a start turned 20 degrees is corrected all along
+    the reach, and a policy sees that correction in every frame of it."""
     dt = 1.0 / CONTROL_HZ
     out = np.eye(4)
     d = goal[:3, 3] - current[:3, 3]
     dist = float(np.linalg.norm(d))
-    move = min(motion.speed * dt, GAIN * dist)
-    out[:3, 3] = current[:3, 3] + (d / dist * move if dist > 1e-9 else 0.0)
     rel = Rotation.from_matrix(goal[:3, :3] @ current[:3, :3].T).as_rotvec()
     angle = float(np.linalg.norm(rel))
-    turn = min(motion.turn * dt, GAIN * angle)
-    step = Rotation.from_rotvec(rel / angle * turn if angle > 1e-9 else np.zeros(3))
-    out[:3, :3] = step.as_matrix() @ current[:3, :3]
+    share = GAIN
+    if dist > 1e-9:
+        share = min(share, motion.speed * dt / dist)
+    if angle > 1e-9:
+        share = min(share, motion.turn * dt / angle)
+    out[:3, 3] = current[:3, 3] + share * d
+    out[:3, :3] = Rotation.from_rotvec(share * rel).as_matrix() @ current[:3, :3]
     return out
 
 
