@@ -30,11 +30,11 @@ class CommandNoise:
     max_yaw_rad: float = 0.15
     window_s: tuple[float, float] = (0.25, 0.5)  # each bump's length, drawn in this range
     #: Times (s from the episode start) a bump may fall in, one bump each: about when the
-    #: demonstrator reaches for the pre-grasp and carries a full cup. Only those phases are
+    #: demonstrator reaches for the pre-grasp (two) and carries a full cup. Only those phases are
     #: pushed (uvta.sim.mujoco_controller.NOISY_PHASES); a bump cut short by its phase's end
     #: leaves the wrist where it was pushed, and the demonstrator goes on from there.
-    phases: tuple[tuple[float, float], ...] = ((0.05, 0.7), (3.2, 3.9))
-    probability: float = 0.8  # chance each phase gets its bump
+    phases: tuple[tuple[float, float], ...] = ((0.05, 0.45), (0.4, 0.8), (3.6, 4.3))
+    probability: float = 0.9  # chance each phase gets its bump
 
 
 @dataclass(frozen=True)
@@ -61,12 +61,14 @@ class NoiseInjector:
             self.bumps.append(_Bump(t0, length, shift, yaw))
 
     def offset(self, t: float) -> tuple[np.ndarray, float]:
-        """The bumps' shift (m, world) and turn (rad about world z) at time t."""
+        """The bumps' shift (m, world) and turn (rad about world z) at time t (summed where
+        two overlap, so the push stays smooth)."""
+        shift, yaw = np.zeros(3), 0.0
         for b in self.bumps:
             if b.t0 <= t <= b.t0 + b.length:
                 s = float(np.sin(np.pi * (t - b.t0) / b.length) ** 2)
-                return b.shift * s, b.yaw * s
-        return np.zeros(3), 0.0
+                shift, yaw = shift + b.shift * s, yaw + b.yaw * s
+        return shift, yaw
 
     def nudge(self, pose: np.ndarray, t: float, dt: float) -> np.ndarray:
         """`pose` (4 x 4, world) as executed at time t: moved by how much the bumps grew since

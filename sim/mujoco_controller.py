@@ -132,7 +132,7 @@ class Motion:
 #: about 55-80% of that), so wherever the wrist is pushed the next command heads for the goal
 #: from there (DART needs exactly this). A phase that has not arrived by its timeout moves on.
 MOTIONS = {
-    Phase.REACH: Motion(0.50, 1.5, 0.004, np.radians(1.5), 2.0),
+    Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
     Phase.LIFT: Motion(0.35, 0.8, 0.003, np.radians(1.5), 1.5),
     Phase.CARRY: Motion(0.45, 1.5, 0.005, np.radians(2.0), 2.0),

@@ -31,7 +31,7 @@ CUP_EMPTY_KG = 0.08
 WATER_KG = 0.30  # a full cup holds 0.3 l
 CUP_HOME = np.array([0.35, 0.0])
 BOWL_AT = np.array([0.35, 0.25])
-CUP_JITTER = 0.04  # the cup stands anywhere within +-4 cm of its home in x and y
+CUP_JITTER = 0.05  # the cup stands anywhere within +-5 cm of its home in x and y
 #: The wrist starts within these of its nominal start (x, y, z in m; yaw about world z in
 #: rad), drawn independently of the cup: where the cup is relative to the hand differs in
 #: every scene, so only the camera can tell the policy where to reach.
@@ -52,7 +52,7 @@ class Layout:
 
     @classmethod
     def sample(cls, seed: int) -> Layout:
-        """The scene of `seed`: cup within +-4 cm of its home, full or empty at even odds, the
+        """The scene of `seed`: cup within +-5 cm of its home, full or empty at even odds, the
         wrist within +-5 cm (x, y), +-3 cm (z) and +-20 degrees of yaw of its nominal start."""
         rng = np.random.default_rng([seed, 20])
         cup = CUP_HOME + rng.uniform(-CUP_JITTER, CUP_JITTER, 2)
