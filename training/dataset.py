@@ -168,7 +168,7 @@ def fit_normalizer(episodes: Iterable[CachedEpisode]) -> Normalizer:
 
 
 def episode_state(ep: CachedEpisode) -> np.ndarray:
-    """(T, 15) privileged state of every frame of a simulated episode (DatasetError if real)."""
+    """(T, 12) privileged state of every frame of a simulated episode (DatasetError if real)."""
     try:
         cup, bowl = scene_points(ep.meta.get("scene") or {})
     except ValueError as e:

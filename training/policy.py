@@ -52,7 +52,7 @@ class Observation:
     tactile: np.ndarray  # (20,) raw VTPM token (the runner subtracts the rollout's baseline)
     wrist_pose: np.ndarray  # (4, 4) live wrist pose in the robot's world frame
     joints: np.ndarray | None = None  # (22,) measured hand joints; needed with use_proprio
-    #: (15,) privileged state of a simulated scene (uvta.training.privileged); needed by a
+    #: (12,) privileged state of a simulated scene (uvta.training.privileged); needed by a
     #: privileged-state policy only, which no real robot can feed.
     state: np.ndarray | None = None
 

@@ -3,8 +3,11 @@
 The ladder's first learned rung (tools/bench/ladder.py) trains a policy on this state in place
 of the wrist image, so that a failure there is in diffusion, anchoring or execution and not in
 perception. The state of a frame is where the cup stood when the episode began and where the
-bowl stands, both in the live wrist frame, and the live wrist pose in the world (position and
-6-D rotation): 15 values. A simulated robot episode records its scene (`uvta.scene`
+bowl stands, both in the live wrist frame, and the live wrist's orientation in the world (6-D
+rotation): 12 values. Only relative quantities: the demonstrator's command depends on where
+its goals are from the hand, never on where the hand is on the table, and a state that also
+held the world position let 40 demonstrations be told apart by where they passed (the policy
+learned paths, not the way to the cup). Two points and the orientation fix the position. A simulated robot episode records its scene (`uvta.scene`
 metadata: cup and bowl positions on the table), which is what makes it privileged: a real
 robot's archive has no such record, and a policy trained on it cannot be deployed there.
 
@@ -22,7 +25,7 @@ import numpy as np
 
 from uvta.training.rotation import matrix_to_rot6d
 
-STATE_DIM = 15
+STATE_DIM = 12
 CUP_MID_HEIGHT = 0.06  # m: the cup's mid-height on the table (its 12 cm height halved)
 
 
@@ -44,7 +47,7 @@ def table_points(cup_xy: np.ndarray, bowl_xy: np.ndarray) -> tuple[np.ndarray, n
 
 
 def privileged_state(wrist: np.ndarray, cup: np.ndarray, bowl: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) or (4, 4) wrist poses, world cup and bowl points -> (N, 15) or (15,) float32."""
+    """(N, 4, 4) or (4, 4) wrist poses, world cup and bowl points -> (N, 12) or (12,) float32."""
     w = np.asarray(wrist, np.float64)
     single = w.ndim == 2
     w = w.reshape(-1, 4, 4)
@@ -52,7 +55,7 @@ def privileged_state(wrist: np.ndarray, cup: np.ndarray, bowl: np.ndarray) -> np
     # A world point p in the wrist frame: R^T (p - t).
     cup_w = np.einsum("nji,nj->ni", rot, cup[None] - pos)
     bowl_w = np.einsum("nji,nj->ni", rot, bowl[None] - pos)
-    out = np.concatenate([cup_w, bowl_w, pos, matrix_to_rot6d(rot)], axis=-1).astype(np.float32)
+    out = np.concatenate([cup_w, bowl_w, matrix_to_rot6d(rot)], axis=-1).astype(np.float32)
     return out[0] if single else out
 
 

@@ -32,8 +32,8 @@ def test_state_values_worked_by_hand() -> None:
     # cup - wrist = (0.2, 0, -0.14) in the world; the wrist's x is world y, its y world -x
     np.testing.assert_allclose(s[:3], [0.0, -0.2, -0.14], atol=1e-7)
     np.testing.assert_allclose(s[3:6], [0.25, -0.25, -0.2], atol=1e-7)
-    np.testing.assert_allclose(s[6:9], [0.1, 0.0, 0.2], atol=1e-7)
-    np.testing.assert_allclose(s[9:], [0, 1, 0, -1, 0, 0], atol=1e-7)  # columns x then y
+    np.testing.assert_allclose(s[6:], [0, 1, 0, -1, 0, 0], atol=1e-7)  # columns x then y
+    assert s.shape == (12,)  # relative only: no world position
     with pytest.raises(ValueError, match="not a simulated episode"):
         scene_points({})
 
