@@ -6,13 +6,14 @@ perception. The state of a frame is where the cup stood when the episode began a
 bowl stands, both in the live wrist frame, and the live wrist's orientation in the world (6-D
 rotation): 12 values. Only relative quantities: the demonstrator's command depends on where
 its goals are from the hand, never on where the hand is on the table, and a state that also
-held the world position let 40 demonstrations be told apart by where they passed (the policy
-learned paths, not the way to the cup). Two points and the orientation fix the position. A simulated robot episode records its scene (`uvta.scene`
-metadata: cup and bowl positions on the table), which is what makes it privileged: a real
-robot's archive has no such record, and a policy trained on it cannot be deployed there.
+held the world position would let a policy tell 40 demonstrations apart by where they
+passed. (Two points and the orientation fix the position all the same.) A simulated robot
+episode records its scene (`uvta.scene` metadata: cup and bowl positions on the table),
+which is what makes it privileged: a real robot's archive has no such record, and a policy
+trained on it cannot be deployed there.
 
 Before the grasp the cup stands where it began; after it, it moves with the hand, whose pose
-is part of the state. So the state determines what the scripted demonstrator does, except
+is given by the state. So the state determines what the scripted demonstrator does, except
 what it learns by touch (the fill), which the policy gets from the tactile token as before.
 """
 
