@@ -183,3 +183,43 @@ def test_find_episodes_skips_unfinished_and_discarded(tmp_path: Path) -> None:
     shutil.copy(a, d)
     assert find_episodes(tmp_path) == [a, d]
     assert find_episodes(a) == [a]
+
+
+@pytest.mark.parametrize("chunk_kib, reorder", [(4096, "swap pairs"), (2, "reversed")])
+def test_messages_come_in_the_mcap_librarys_log_time_order(
+    tmp_path: Path, chunk_kib: int, reorder: str
+) -> None:
+    """A file written out of log-time order (by the mcap library's writer: ours never does)
+    reads back as the mcap library's own log-time merge orders it, within one chunk (read
+    chunk by chunk) and across overlapping chunks (merged)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.writer import Writer
+
+    from uvta.archive import reader
+
+    builder = MessageBuilder(WRIST_T_TRACKER, WRIST_T_CAMERA)
+    rows = [
+        (o, s.host_arrival_ns) for s in _samples(0.5) for o in builder.build(s, s.host_arrival_ns)
+    ]
+    if reorder == "swap pairs":  # each pair later-first; equal times stay in writing order
+        rows = [r for k in range(0, len(rows) - 1, 2) for r in (rows[k + 1], rows[k])]
+    else:
+        rows = rows[::-1]
+    path = tmp_path / "ep.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=chunk_kib * 1024)
+        w.add_metadata("uvta.session", SESSION)
+        for out, t in rows:
+            w.write_message(out.topic, out.message, t, t - 1000)
+        w.finish()
+    ep = open_episode(path)
+    assert reader._chunks_in_time_order(ep._summary) == (reorder == "swap pairs")
+    with open(path, "rb") as f:
+        want = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+    assert [(t, lt) for t, lt, _ in want] != [(o.topic, t) for o, t in rows]  # reordered
+    got = [(m.topic, m.log_time_ns, m.message.SerializeToString()) for m in ep.messages()]
+    assert got == want and len(got) == len(rows)
+    raw = [(m.topic, m.log_time_ns, m.message) for m in ep.messages(decode=False)]
+    assert raw == want
+    fsr = [m.log_time_ns for m in ep.messages([FSR])]
+    assert fsr == [t for topic, t, _ in want if topic == FSR]
