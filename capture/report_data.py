@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -125,29 +126,34 @@ def gather(ep: Episode) -> EpisodeData:
     pub: dict[str, list[int]] = {}
     arrive: dict[str, list[int]] = {}
     touch_t: list[int] = []
-    touch: list[list[float]] = []
+    touch: list[Any] = []  # the 20 FSR counts of each sample, summed per finger at the end
     tactile: dict[int, list[float]] = {}  # robot: capture ns -> per-finger mean deformation
     joints_t: list[int] = []
-    joints: list[list[float]] = []
+    joints: list[Any] = []
     devices: dict[str, DeviceSeries] = {}
     windows: dict[int, object] = {}
     thumbs: list[tuple[float, bytes]] = []
     cam = 0
     for m in ep.messages():
-        pub.setdefault(m.topic, []).append(m.publish_time_ns)
-        arrive.setdefault(m.topic, []).append(m.log_time_ns)
-        msg = m.message
-        if m.topic == FSR:
-            c = np.asarray(msg.counts, dtype=float)
-            if c.size == 20:
+        topic, msg = m.topic, m.message
+        times = pub.get(topic)
+        if times is None:
+            times = pub[topic] = []
+            arrive[topic] = []
+        times.append(m.publish_time_ns)
+        arrive[topic].append(m.log_time_ns)
+        if topic == FSR:
+            if len(msg.counts) == 20:
                 touch_t.append(m.publish_time_ns)
-                touch.append(c.reshape(5, 4).sum(axis=1).tolist())
-        elif m.topic == EXO and len(msg.angles) == 22:
-            joints_t.append(m.publish_time_ns)
-            joints.append(list(msg.angles))
-        elif m.topic == ROBOT_HAND_STATE and len(msg.positions) == 22:
-            joints_t.append(m.publish_time_ns)
-            joints.append(list(msg.positions))
+                touch.append(msg.counts)
+        elif topic == EXO:
+            if len(msg.angles) == 22:
+                joints_t.append(m.publish_time_ns)
+                joints.append(msg.angles)
+        elif topic == ROBOT_HAND_STATE:
+            if len(msg.positions) == 22:
+                joints_t.append(m.publish_time_ns)
+                joints.append(msg.positions)
         elif m.topic in _TACTILE:
             row = tactile.setdefault(m.publish_time_ns, [np.nan] * 5)
             row[_TACTILE[m.topic]] = float(np.frombuffer(msg.data, np.uint8).mean())
@@ -166,9 +172,10 @@ def gather(ep: Episode) -> EpisodeData:
             for w in msg.faults:
                 windows[w.id] = w
     touch_unit = "FSR counts (sum of 4 regions)"
+    fingers = np.asarray(touch, float).reshape(-1, 5, 4).sum(axis=2)
     if not touch and tactile:
         touch_t = sorted(tactile)
-        touch = [tactile[t] for t in touch_t]
+        fingers = np.asarray([tactile[t] for t in touch_t], float).reshape(-1, 5)
         touch_unit = "mean deformation (0-255)"
     names = sorted(pub)
     return EpisodeData(
@@ -178,7 +185,7 @@ def gather(ep: Episode) -> EpisodeData:
             k: (np.asarray(arrive[k], np.int64) - np.asarray(pub[k], np.int64)) / 1e6 for k in names
         },
         touch_t=(np.asarray(touch_t, np.int64) - start_ns) / 1e9,
-        touch=np.asarray(touch, float).reshape(-1, 5),
+        touch=fingers,
         touch_unit=touch_unit,
         joints_t=(np.asarray(joints_t, np.int64) - start_ns) / 1e9,
         joints=np.asarray(joints, float).reshape(-1, 22),
