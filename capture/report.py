@@ -125,11 +125,27 @@ def _row(
     return f'<tr class="{cls}">{tds}</tr>'
 
 
+_SCALES = (cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_COLOR)
+
+
+def _decode_small(jpeg: bytes, first: int) -> tuple[np.ndarray | None, int]:
+    """The frame decoded at the smallest JPEG scale, from `_SCALES[first]` on, still at least
+    THUMB_WIDTH wide (a reduced decode skips most of the work), and that scale's index for
+    the next frame of the same camera; None where it does not decode."""
+    buf = np.frombuffer(jpeg, np.uint8)
+    for k in range(first, len(_SCALES)):
+        img = cv2.imdecode(buf, _SCALES[k])
+        if img is None or img.shape[1] >= THUMB_WIDTH:
+            return img, k
+    return img, len(_SCALES) - 1
+
+
 def _thumbnails(data: EpisodeData, folder: Path) -> str:
     figs = []
+    scale = 0
     for i, (t_s, jpeg) in enumerate(data.thumbnails):
         t = round(t_s, 2) + 0.0  # no "-0.00 s" for a frame captured a hair before the start
-        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        img, scale = _decode_small(jpeg, scale)
         if img is None:
             figs.append(f"<figure>undecodable frame<figcaption>{t:.2f} s</figcaption></figure>")
             continue
