@@ -14,8 +14,9 @@ from typing import Any
 import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from uvta.archive.topics import DIAGNOSTICS
 from uvta.capture.report_data import EpisodeData
@@ -57,6 +58,20 @@ def _save(fig: Figure, out: Path) -> str:
     return out.name
 
 
+_SUPERSCRIPT = str.maketrans(
+    "-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079"
+)
+
+
+def _decade(value: float, _pos: int | None = None) -> str:
+    """A log axis' decade as 10 with a Unicode superscript, as matplotlib writes it with
+    mathtext, whose parse each new figure redoes."""
+    exponent = np.log10(value) if value > 0 else np.nan
+    if not np.isfinite(exponent) or abs(exponent - round(exponent)) > 1e-9:
+        return ""
+    return "10" + str(round(exponent)).translate(_SUPERSCRIPT)
+
+
 def _thin(n: int) -> slice:
     return slice(None, None, max(1, n // _MAX_POINTS))
 
@@ -86,12 +101,23 @@ def rates(data: EpisodeData, out: Path) -> str:
         top = max(top, float(hz.max()))
         ax.stairs(np.maximum(hz, 0.5), edges, label=topic, lw=1.2, baseline=None)
     ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(_decade))
     ax.set_ylim(0.4, top * 3)
     ax.set(xlabel="capture time (s from start)", ylabel="Hz", title="stream rates")
     ax.legend(fontsize=7, ncol=4, loc="upper right")
     ax.grid(alpha=0.3)
     _layout(fig)
     return _save(fig, out)
+
+
+def _bars(ax, rects: list[tuple[float, float, float, float]], colors: list, **kw: Any) -> None:
+    """Rectangles (x, width, y, height) as one collection drawn in order, as broken_barh
+    draws them, without one collection (and its draw) per lane or window."""
+    if rects:
+        r = np.asarray(rects, float)
+        x0, x1, y0, y1 = r[:, 0], r[:, 0] + r[:, 1], r[:, 2], r[:, 2] + r[:, 3]
+        verts = np.stack([np.c_[x0, y0], np.c_[x0, y1], np.c_[x1, y1], np.c_[x1, y0]], axis=1)
+        ax.add_collection(PolyCollection(verts, color=colors, **kw))
 
 
 @_plot
@@ -103,22 +129,22 @@ def timeline(data: EpisodeData, out: Path) -> str:
             lanes.append(name)
     fig = Figure(figsize=(11, 0.9 + 0.32 * max(1, len(lanes))))
     ax = fig.add_subplot()
+    samples = []
     for i, topic in enumerate(lanes):
         t = data.capture_s.get(topic)
         if t is not None and t.size:
             cut = np.flatnonzero(np.diff(t) > 0.25) + 1  # a hole longer than a silence window
-            bars = [(float(a[0]), max(float(a[-1] - a[0]), 0.01)) for a in np.split(t, cut)]
-            ax.broken_barh(bars, (i - 0.15, 0.3), color="0.75")
+            for a in np.split(t, cut):
+                samples.append((float(a[0]), max(float(a[-1] - a[0]), 0.01), i - 0.15, 0.3))
+    _bars(ax, samples, ["0.75"])
+    windows, colors = [], []
     for f in data.faults:
         i = lanes.index(f.stream)
-        ax.broken_barh(
-            [(f.start_s, max(f.end_s - f.start_s, 0.02))],
-            (i - 0.35, 0.7),
-            color="tab:red" if f.kind != "device" else "tab:orange",
-            alpha=0.8,
-        )
+        windows.append((f.start_s, max(f.end_s - f.start_s, 0.02), i - 0.35, 0.7))
+        colors.append("tab:red" if f.kind != "device" else "tab:orange")
         if f.lost:
             ax.text(f.end_s, i + 0.38, f"{f.lost} lost", fontsize=7, color="tab:red")
+    _bars(ax, windows, colors, alpha=0.8)
     for name, s in data.devices.items():
         d = np.diff(np.asarray(s.dropped, float), prepend=s.dropped[0] if s.dropped else 0)
         hit = np.flatnonzero(d > 0)
