@@ -1,11 +1,13 @@
 """QA report speed: seconds per episode of `uvta-review DIR --report OUT`, against the plain
 reader pass (open the episode, decode every message) over the same episodes in the same run.
 
-    python tools/bench/report.py [--archives DIR] [--seconds 10]
+    python tools/bench/report.py [--archives DIR] [--seconds 10] [--workers N]
 
 Without --archives, a human episode (`uvta-capture --sim`, real drivers and emulators), a
 robot teleoperation episode and a robot rollout episode (MuJoCo, scripted) of --seconds each
-are written to a temporary folder first. Target: under 2 s per 10 s episode on 2 cores.
+are written to a temporary folder first. Target: under 2 s per 10 s episode on 2 cores. The
+CPU seconds (the report process and its workers) say what one free core would take, on a
+machine whose other core is busy.
 """
 
 from __future__ import annotations
@@ -67,10 +69,19 @@ def simulated_archive(root: Path, seconds: float) -> None:
         write_log(path, robot.log, options, meta, "teleop" if name == "demonstration" else "policy")
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished workers: what one free core would take."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--archives", type=Path, help="an archive folder (default: simulated)")
     p.add_argument("--seconds", type=float, default=10.0, help="simulated episode length")
+    p.add_argument(
+        "--workers", type=int, default=None, help="episodes drawn at once (default: one per core)"
+    )
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.archives or Path(tmp) / "archive"
@@ -89,15 +100,16 @@ def main() -> int:
                 f"  {path.name}: {spans[-1]:.1f} s, {n} messages, reader {read_s[-1]:.2f} s",
                 file=sys.stderr,
             )
-        t0 = time.perf_counter()
-        write_report(root, Path(tmp) / "report")
-        report_s = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), _cpu_s()
+        write_report(root, Path(tmp) / "report", workers=args.workers)
+        report_s, cpu_s = time.perf_counter() - t0, _cpu_s() - c0
     per_ep = report_s / len(paths)
     per_10s = report_s / sum(spans) * 10
     base = sum(read_s) / len(paths)
     print(
         f"report: {per_ep:.2f} s per episode ({per_10s:.2f} s per 10 s of episode, target < 2), "
         f"reader pass alone {base:.2f} s per episode ({per_ep / base:.1f}x), "
+        f"CPU {cpu_s / sum(spans) * 10:.2f} s per 10 s of episode, "
         f"{len(paths)} episodes, {os.cpu_count()} cores"
     )
     return 0
