@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--steps",
         type=int,
-        help="train this many optimiser steps instead of epochs (the config's budget; cpu: 1800)",
+        help="train this many optimiser steps instead of epochs (the config's budget; cpu: 3000)",
     )
     p.add_argument("--lr", type=float, help="override the config's peak learning rate")
     p.add_argument("--batch-size", type=int, help="override the config's batch size (the config's)")
