@@ -63,7 +63,7 @@ def _vit(cfg: ModelConfig) -> nn.Module:
 
 def _resnet(cfg: ModelConfig) -> nn.Module:
     widths = tuple(cfg.resnet_widths)
-    # Output stride 8 (the last two stages dilated, not strided): a 10 x 10 map at 80 px,
+    # Output stride 8 (the last two stages dilated, not strided): an 8 x 8 map at 64 px,
     # fine enough for the soft-argmax to say where the cup stands.
     trunk = ResNet(BasicBlock, [1, 1, 1, 1], num_classes=0, global_pool="", in_chans=3,
                    stem_width=widths[0], channels=widths, output_stride=8,
