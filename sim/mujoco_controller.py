@@ -211,11 +211,9 @@ class ScriptedController:
         self.grip_reading: list[float] = []
         self.hold_reading: list[float] = []
         self.decision: Decision | None = None
-        self.wrist_t_cup: np.ndarray | None = None
         self._held: np.ndarray | None = None
         self.phase = Phase.REACH
         self.phase_k = 0  # control periods spent in the current phase
-        self.k = 0
         self._last = robot.sim.wrist_pose()  # the measured pose one period ago
         #: The wrist goal of each motion phase; those after the lift are added at the decision.
         self.goals = {Phase.REACH: self.pre, Phase.APPROACH: self.grasp, Phase.LIFT: self.lifted}
@@ -264,7 +262,6 @@ class ScriptedController:
 
     def command(self) -> tuple[np.ndarray, np.ndarray]:
         """The next waypoint (wrist pose, 22 joints) given the robot's state now."""
-        self.k += 1
         self.phase_k += 1
         held_s = self.phase_k / CONTROL_HZ
         now = self.robot.sim.wrist_pose()
@@ -303,8 +300,8 @@ class ScriptedController:
     def _decide(self, now: np.ndarray) -> None:
         rise = float(np.mean(self.hold_reading) - np.mean(self.grip_reading))
         self.decision = Decision(rise, rise > FULL_RISE)
-        self.wrist_t_cup = np.linalg.inv(now) @ self.robot.sim.cup_pose()
-        self.goals |= self._held_goals(self.wrist_t_cup)
+        wrist_t_cup = np.linalg.inv(now) @ self.robot.sim.cup_pose()  # the grasp achieved
+        self.goals |= self._held_goals(wrist_t_cup)
         self._next(Phase.CARRY if self.decision.full else Phase.LOWER)
 
 

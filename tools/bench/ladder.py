@@ -9,7 +9,7 @@ Each rung isolates one link of archive -> policy -> robot, so a policy that fail
    nearest demonstration by start pose (uvta.sim.open_loop: the floor; a task where it
    scores well needs no perception);
 1. a privileged-state policy (uvta.training.privileged: where the cup began and the bowl is,
-   in the wrist frame, and the wrist pose; touch; no image), `--config` with the image
+   in the wrist frame, and the wrist's orientation; touch; no image), `--config` with the image
    encoder swapped for an MLP over that state (`--state-steps`): if it fails, the fault is in
    diffusion, anchoring or execution, not perception;
 2. one demonstration overfitted (`--overfit-steps`), rolled out in its own scene: if it
