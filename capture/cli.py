@@ -81,8 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--robot",
         action="store_true",
-        help="with --sim: write simulated robot teleoperation episodes (embodiment robot, "
-        "fixed scene and start pose) instead of human ones",
+        help="with --sim: write simulated robot episodes instead of human ones: the scripted "
+        "demonstrator in MuJoCo, each episode in its own scene and start pose drawn from "
+        "--seed, with DART noise on the executed wrist",
     )
     p.add_argument(
         "--warmup",

@@ -207,6 +207,7 @@ def _check_args(args: argparse.Namespace) -> tuple[int, int]:
     check_number("--rollouts", args.rollouts, 1, 100_000)
     check_number("--seed", args.seed, 0, 100_000)
     check_number("--duration", args.duration, 0, 600, low_open=True)
+    check_number("--execute-steps", args.execute_steps, 1, 16)
     if not (32 <= width <= 4096 and 32 <= height <= 4096):
         raise ValueError(f"--camera {args.camera}: give 32 to 4096 pixels each way, e.g. 640x480")
     check_device(args.device)
@@ -242,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=8.0, help="seconds per rollout (8)")
     p.add_argument("--camera", default="640x480",
                    help="wrist camera WxH; must be the demonstrations' size (640x480)")  # fmt: skip
+    p.add_argument("--execute-steps", type=int, default=8, metavar="N",
+                   help="waypoints of each 16-step plan executed before replanning; fewer "
+                   "replans more often (8, the paper's)")  # fmt: skip
     p.add_argument("--device", help="torch device (default: CUDA when available, else CPU)")
     p.add_argument("--force", action="store_true",
                    help="replace an earlier rollouts.csv (never an episode)")  # fmt: skip
@@ -256,10 +260,11 @@ def main(argv: list[str] | None = None) -> int:
         outputs.check_output(out / "summary.json", "--out", force=True)
         _check_policy(args.policy, width, height)
         options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
-                              device=args.device)  # fmt: skip
+                              args.execute_steps, args.device)  # fmt: skip
         result = evaluate(args.policy, out, options)
         write_table(table, result.scores)
         summary = {"policy": str(args.policy), "seed": args.seed, "rollouts": args.rollouts,
+                   "execute_steps": args.execute_steps,
                    "sr": result.sr, "ci95": list(result.ci),
                    "scores": [float(s.score) for s in result.scores],
                    "full": [s.full for s in result.scores]}  # fmt: skip
