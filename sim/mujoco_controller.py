@@ -144,9 +144,6 @@ MOTIONS = {
 GAIN = 1.0  # of the remaining way per period, within the speed limits
 REST_M, REST_RAD = 0.0005, np.radians(0.2)  # per control period: the wrist has stopped
 STALL_M, STALL_RAD = 0.025, np.radians(15.0)  # ... this near its goal: as near as it gets
-#: Phases whose executed commands the DART noise may push: the reach and the carry, never
-#: while the fingers close, the cup is weighed, tipped or set down.
-NOISY_PHASES = frozenset({Phase.REACH, Phase.CARRY})
 CLOSE_S, WEIGH_S, POUR_S, RELEASE_S = 1.0, 0.7, 0.8, 0.5
 #: The phase after each motion phase that ends on arrival (UNTILT and AWAY end the episode).
 FOLLOWING = {Phase.REACH: Phase.APPROACH, Phase.APPROACH: Phase.CLOSE, Phase.LIFT: Phase.WEIGH,
@@ -318,11 +315,12 @@ def run_scripted(
     robot.reset(layout, start_pose(layout), Q_OPEN)
     ctl = ScriptedController(robot)
     injector = NoiseInjector(noise, noise_seed) if noise is not None else None
-    for k in range(round(duration_s * CONTROL_HZ)):
+    dt = 1.0 / CONTROL_HZ
+    for _ in range(round(duration_s * CONTROL_HZ)):
         wrist, q = ctl.command()
         executed = None
-        if injector is not None and ctl.phase in NOISY_PHASES:
-            executed = injector.nudge(wrist, k / CONTROL_HZ, 1.0 / CONTROL_HZ)
+        if injector is not None:  # timed from the phase's start (phase_k counts this period)
+            executed = injector.nudge(wrist, ctl.phase.value, ctl.phase_k * dt, dt)
         robot.step(wrist, q, executed)
     return ctl
 

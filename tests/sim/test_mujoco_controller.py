@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uvta.sim.command_noise import CommandNoise
+from uvta.sim.command_noise import CommandNoise, NoiseInjector
 from uvta.sim.milestones import score_rollout
 from uvta.sim.mujoco_controller import Q_OPEN, Phase, ScriptedController, run_scripted, start_pose
 from uvta.sim.mujoco_robot import SimRobot
@@ -103,3 +103,27 @@ def test_the_hand_lets_go_and_rests_where_it_never_was_on_the_way() -> None:
     starts = [start_pose(Layout.sample(s))[2, 3] for s in range(200)]
     rest = poses[Phase.AWAY][-1]
     assert rest[2, 3] > max(starts) + 0.02
+
+
+def test_pushes_near_the_cup_are_millimetres_and_the_weighing_is_never_pushed() -> None:
+    # The failures a learned policy shows are at the cup (an approach a centimetre long, a
+    # wrist that sinks while the fingers close): the demonstrations are pushed there too, a
+    # few millimetres, and never while the cup is weighed, tipped or set down.
+    robot = SimRobot(render=False)
+    near: list[float] = []
+    for i in range(4):
+        lay = Layout.sample(4000 + i)
+        robot.reset(lay, start_pose(lay), Q_OPEN)
+        ctl = ScriptedController(robot)
+        injector = NoiseInjector(CommandNoise(), 4000 + i)
+        for _ in range(240):
+            wrist, q = ctl.command()
+            executed = injector.nudge(wrist, ctl.phase.value, ctl.phase_k / 30.0, 1.0 / 30.0)
+            push = float(np.linalg.norm(executed[:3, 3] - wrist[:3, 3]))
+            if ctl.phase in (Phase.APPROACH, Phase.CLOSE):
+                near.append(push)
+            if ctl.phase in (Phase.WEIGH, Phase.TILT, Phase.POUR, Phase.LOWER, Phase.RELEASE):
+                assert push == 0.0
+            robot.step(wrist, q, executed)
+        assert score_rollout(robot.log).score == Fraction(1)
+    assert 0.0002 < max(near) < 0.005  # per period; a bump there is 11 mm at most in all
