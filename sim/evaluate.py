@@ -26,7 +26,7 @@ from uvta.archive.layout import episode_path
 from uvta.archive.topics import CAMERA_IMAGE
 from uvta.numbers import check_number
 from uvta.outputs import OutputError
-from uvta.sim.milestones import TASK, Score, score_rollout
+from uvta.sim.milestones import TASK, Score, decision, score_rollout
 from uvta.sim.mujoco_controller import Q_OPEN, start_pose
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import CONTROL_HZ, Layout
@@ -262,12 +262,14 @@ def main(argv: list[str] | None = None) -> int:
         options = EvalOptions(args.rollouts, args.seed, args.duration, width, height,
                               args.execute_steps, args.device)  # fmt: skip
         result = evaluate(args.policy, out, options)
+        right, lifted = decision(result.scores)
         write_table(table, result.scores)
         summary = {"policy": str(args.policy), "seed": args.seed, "rollouts": args.rollouts,
                    "execute_steps": args.execute_steps,
                    "sr": result.sr, "ci95": list(result.ci),
                    "scores": [float(s.score) for s in result.scores],
-                   "full": [s.full for s in result.scores]}  # fmt: skip
+                   "full": [s.full for s in result.scores],
+                   "lifted": lifted, "right_branch": right}  # fmt: skip
         outputs.write_text(out / "summary.json", json.dumps(summary, indent=1))
     except (PolicyError, CheckpointError, ValueError, OSError) as e:
         print(f"uvta-eval: {e}", file=sys.stderr)
@@ -279,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     lo, hi = result.ci
     print(f"{TASK}  SR {result.sr:.1f}  (95% CI {lo:.1f}-{hi:.1f}, {args.rollouts} rollouts, "
-          f"seed {args.seed})  episodes and rollouts.csv in {out}")  # fmt: skip
+          f"seed {args.seed}); {right} of the {lifted} lifted cups took their fill's branch; "
+          f"episodes and rollouts.csv in {out}")  # fmt: skip
     return 0
 
 

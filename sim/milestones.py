@@ -58,6 +58,13 @@ class Score:
         return None if self.to_bowl is None else self.to_bowl == self.full
 
 
+def decision(scores: list[Score]) -> tuple[int, int]:
+    """(how many lifted cups took their fill's branch, how many were lifted): pour a full cup,
+    put an empty one back. A touch-blind policy can only guess the branch."""
+    lifted = [s.decided_right for s in scores if s.decided_right is not None]
+    return sum(lifted), len(lifted)
+
+
 def _tilt_deg(cup: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cup[2, 2], -1.0, 1.0))))
 

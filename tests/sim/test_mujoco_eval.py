@@ -60,6 +60,9 @@ def test_eval_writes_n_scored_rollout_episodes(
     lo, hi = summary["ci95"]
     assert lo <= summary["sr"] <= hi and hi > lo
     assert f"SR {summary['sr']:.1f}" in printed.out
+    # the decision counts the rollouts that lifted the cup (reached "draw")
+    assert summary["lifted"] == sum("draw" in m["milestones"] for m in by_rollout.values())
+    assert f"{summary['right_branch']} of the {summary['lifted']} lifted" in printed.out
     # uvta-score reads the same table to the same rate
     assert score_main([str(out / "rollouts.csv"), "--tasks", "liquid_transfer"]) == 0
     assert f"SR {summary['sr']:5.1f}  (3 rollouts)" in capsys.readouterr().out

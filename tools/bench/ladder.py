@@ -37,7 +37,7 @@ import numpy as np
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import open_episode
 from uvta.sim.evaluate import EvalOptions, EvalResult, evaluate, scene_seed, wilson_interval
-from uvta.sim.milestones import Score, score_rollout
+from uvta.sim.milestones import Score, decision, score_rollout
 from uvta.sim.mujoco_controller import run_scripted
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
@@ -47,15 +47,10 @@ from uvta.training.score import success_rate
 from uvta.training.train import ABLATIONS, TrainOptions, train
 
 
-def decision(scores: list[Score]) -> tuple[float | None, int]:
-    """(percent of lifted cups that took their fill's branch, how many were lifted)."""
-    lifted = [s.decided_right for s in scores if s.decided_right is not None]
-    return (100.0 * float(np.mean(lifted)) if lifted else None), len(lifted)
-
-
 def _row(rung: str, name: str, scores: list[Score], **extra: object) -> dict:
     sr = float(success_rate([s.score for s in scores]))
-    right, lifted = decision(scores)
+    n_right, lifted = decision(scores)
+    right = 100.0 * n_right / lifted if lifted else None
     return {"rung": rung, "name": name, "sr": sr, "ci95": list(wilson_interval(sr, len(scores))),
             "decision": right, "lifted": lifted, "rollouts": len(scores),
             "scores": [float(s.score) for s in scores], **extra}  # fmt: skip
