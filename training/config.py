@@ -73,6 +73,13 @@ class ModelConfig:
     use_tactile_head: bool = True  # False: no future-tactile head and no tactile loss
     use_proprio: bool = False  # True: the normalised joint state joins the condition
     proprio_dim: int = 22
+    # Observation history (dp: n_obs_steps 2): the condition holds the observations of
+    # obs_steps frames, obs_stride frames apart, ending with the present, each encoded alike
+    # and concatenated. The stride is a replanning runner's update period (it keeps what it
+    # saw at its last updates, execute_steps frames apart), so train and deploy see one
+    # history; before an episode's first frame the first one stands in. 1: the present only.
+    obs_steps: int = 1
+    obs_stride: int = 8
 
     def __post_init__(self) -> None:
         vit = self.vision_encoder == "vit"  # the ViT's own constraints bind only the ViT
@@ -111,6 +118,8 @@ class ModelConfig:
                 "resnet_widths must be 4 multiples of 16 (GroupNorm of 16 channels a group)",
             ),
             (0 <= self.shift_pixels < self.image_size // 2, "shift_pixels must be in 0..S/2"),
+            (1 <= self.obs_steps <= 8, "obs_steps must be between 1 and 8"),
+            (1 <= self.obs_stride <= self.horizon, "obs_stride must be between 1 and horizon"),
             (
                 self.prediction_type in PREDICTION_TYPES,
                 f"prediction_type must be one of {PREDICTION_TYPES}",
@@ -137,11 +146,12 @@ class ModelConfig:
 
     @property
     def condition_dim(self) -> int:
-        """Width of the fused condition vector (404 with the paper's settings)."""
+        """Width of the fused condition vector (404 with the paper's settings): one
+        observation's width times obs_steps."""
         width = self.vit_embed_dim
         width += self.tactile_dim if self.use_tactile_input else 0
         width += self.proprio_dim if self.use_proprio else 0
-        return width
+        return width * self.obs_steps
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 from uvta.archive.layout import find_episodes
 from uvta.archive.reader import ArchiveError
 from uvta.training.cache import CachedEpisode, EpisodeCache
+from uvta.training.config import ModelConfig
 from uvta.training.normalizer import Normalizer
 from uvta.training.privileged import privileged_state, scene_points
 from uvta.training.streams import HUMAN, ROBOT, EpisodeRejected
@@ -181,14 +182,24 @@ class UVTADataset(Dataset):
     """Normalised samples (one per frame with a real first action) from processed episodes.
 
     With `state`, each sample also has the privileged state (uvta.training.privileged) of its
-    frame; every episode must then be a simulated one."""
+    frame; every episode must then be a simulated one. With `obs_steps` n > 1 the observation
+    fields (image, tactile, proprio, state) hold n frames `obs_stride` apart, ending with the
+    sample's own, on an axis after the batch's; frames before the episode's first repeat it."""
 
     def __init__(
-        self, episodes: list[CachedEpisode], normalizer: Normalizer, state: bool = False
+        self,
+        episodes: list[CachedEpisode],
+        normalizer: Normalizer,
+        state: bool = False,
+        obs_steps: int = 1,
+        obs_stride: int = 1,
     ) -> None:
         if not episodes:
             raise DatasetError("no episodes to train on")
         self.episodes = episodes
+        # Frame offsets of the history, oldest first; None: the present frame only.
+        back = obs_stride * np.arange(obs_steps - 1, -1, -1, dtype=np.int64)
+        self.history = back if obs_steps > 1 else None
         self.normalizer = normalizer
         self.states = [episode_state(ep) for ep in episodes] if state else None
         eps, frames = [], []
@@ -200,6 +211,14 @@ class UVTADataset(Dataset):
         self.frame_of = np.concatenate(frames)
         emb = np.array([EMBODIMENT_ID[e.embodiment] for e in episodes], np.int64)
         self.embodiment_of = emb[self.episode_of]
+
+    @classmethod
+    def for_model(
+        cls, episodes: list[CachedEpisode], normalizer: Normalizer, model: ModelConfig
+    ) -> UVTADataset:
+        """The samples a model of this config trains on: its privileged state, its history."""
+        return cls(episodes, normalizer, state=model.vision_encoder == "state",
+                   obs_steps=model.obs_steps, obs_stride=model.obs_stride)  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.frame_of)
@@ -221,16 +240,18 @@ class UVTADataset(Dataset):
             ep, f = self.episodes[e], self.frame_of[sel]
             emb = ep.embodiment
             norm = self.normalizer.normalize
-            parts.setdefault("image", []).append(ep["images"][f])
-            parts.setdefault("tactile", []).append(norm(emb, "tactile", ep["tactile"][f]))
-            parts.setdefault("proprio", []).append(norm(emb, "proprio", ep["joints"][f]))
+            # The observation fields' frames: (k,) or, with a history, (k, obs_steps).
+            fo = f if self.history is None else np.maximum(f[:, None] - self.history, 0)
+            parts.setdefault("image", []).append(ep["images"][fo])
+            parts.setdefault("tactile", []).append(norm(emb, "tactile", ep["tactile"][fo]))
+            parts.setdefault("proprio", []).append(norm(emb, "proprio", ep["joints"][fo]))
             parts.setdefault("action", []).append(norm(emb, "action", ep["action"][f]))
             parts.setdefault("action_mask", []).append(ep["action_mask"][f])
             tt = ep["tactile_target"][f]
             parts.setdefault("tactile_target", []).append(norm(emb, "tactile", tt))
             parts.setdefault("tactile_mask", []).append(ep["tactile_mask"][f])
             if self.states is not None:
-                parts.setdefault("state", []).append(norm(emb, "state", self.states[e][f]))
+                parts.setdefault("state", []).append(norm(emb, "state", self.states[e][fo]))
         for k, v in parts.items():
             out[k] = torch.from_numpy(np.concatenate(v)[pos])  # back to the asked order
         out["embodiment"] = torch.from_numpy(self.embodiment_of[idx])

@@ -11,6 +11,8 @@ Batch contract (from the data side): `image` uint8 (B, 3, S, S) RGB; `tactile` f
 in [-1, 1]; `action` float (B, H, 31) normalised; `action_mask` bool (B, H), True on real
 steps; `tactile_target` float (B, H, 20); `tactile_mask` bool (B, H); `proprio` float (B, 22);
 `embodiment` int64 (B,), 0 human, 1 robot (normalisation is per embodiment, done before).
+With an observation history (`obs_steps` n > 1) the observation fields (image, tactile,
+proprio, state) have a history axis after the batch axis, (B, n, ...), oldest first.
 """
 
 from __future__ import annotations
@@ -77,7 +79,28 @@ class UVTAPolicy(nn.Module):
     ) -> torch.Tensor:
         """The fused condition (B, condition_dim): visual token [+ tactile] [+ proprio].
 
-        A privileged-state model (vision_encoder "state") encodes `state` in place of the image."""
+        A privileged-state model (vision_encoder "state") encodes `state` in place of the image.
+        With a history, each of its observations is encoded alike and the conditions joined."""
+        n = self.cfg.obs_steps
+        if n > 1:
+            if image.dim() != 5 or image.shape[1] != n:
+                raise ValueError(f"obs_steps {n}: image must be (B, {n}, 3, S, S), "
+                                 f"got {tuple(image.shape)}")  # fmt: skip
+
+            def flat(x: torch.Tensor | None) -> torch.Tensor | None:
+                return None if x is None else x.flatten(0, 1)
+
+            cond = self._encode_one(flat(image), flat(tactile), flat(proprio), flat(state))
+            return cond.reshape(image.shape[0], -1)
+        return self._encode_one(image, tactile, proprio, state)
+
+    def _encode_one(
+        self,
+        image: torch.Tensor,
+        tactile: torch.Tensor,
+        proprio: torch.Tensor | None,
+        state: torch.Tensor | None,
+    ) -> torch.Tensor:
         if self.state_input:
             if state is None:
                 raise ValueError("this model conditions on the privileged state; pass it")

@@ -116,8 +116,17 @@ class PolicyRunner:
                 f"execute_steps {self.options.execute_steps} must be between 1 and the "
                 f"horizon ({config.model.horizon})"
             )
+        m = config.model
+        if m.obs_steps > 1 and self.options.execute_steps != m.obs_stride:
+            raise PolicyError(
+                f"this policy sees {m.obs_steps} observations {m.obs_stride} frames apart, the "
+                f"observations of its last updates: execute {m.obs_stride} steps per plan, not "
+                f"{self.options.execute_steps}"
+            )
         check_robot_statistics(normalizer, config, config.source)
         self.config = config
+        # The model inputs of the last obs_steps updates, oldest first (a history policy's).
+        self.history: list[dict[str, torch.Tensor]] = []
         self.normalizer = normalizer
         self.device = _device(self.options.device)
         self.model = model.to(self.device).eval()
@@ -139,8 +148,10 @@ class PolicyRunner:
         return cls(model, ckpt.normalizer, ckpt.config, options)
 
     def reset(self, seed: int | None = None) -> None:
-        """Start a new rollout: the next observation's tactile token becomes the baseline."""
+        """Start a new rollout: the next observation's tactile token becomes the baseline
+        (and, with a history, stands in for the observations before it)."""
         self.baseline = None
+        self.history = []
         if seed is not None:
             self.generator.manual_seed(seed)
 
@@ -176,6 +187,10 @@ class PolicyRunner:
     def sample(self, obs: Observation) -> torch.Tensor:
         """The normalised chunk (horizon, 31) for one observation (16 DDIM steps)."""
         x = self.model_inputs(obs)
+        n = self.config.model.obs_steps
+        if n > 1:  # this update's inputs join the last ones', as the dataset serves them
+            self.history = [*(self.history or [x] * n)[1:], x]
+            x = {k: torch.stack([h[k] for h in self.history], dim=1) for k in x}
         chunk = self.model.sample(x["image"], x["tactile"], x.get("proprio"), self.generator,
                                   state=x.get("state"))  # fmt: skip
         return chunk[0]

@@ -194,9 +194,11 @@ def prepare_data(options: TrainOptions, config: RunConfig, rank: int = 0) -> _Da
     used = {id(e) for e in train_eps}
     unused = [e for e in human + robot if id(e) not in used]
     manifest = _manifest({"train": train_eps, "heldout": heldout, "unused": unused}, options)
-    state = config.model.vision_encoder == "state"  # the privileged-state rung's input
-    eval_ds = UVTADataset(heldout, normalizer, state) if heldout else None
-    return _Data(UVTADataset(train_eps, normalizer, state), eval_ds, normalizer, manifest)
+    def samples(eps: list[CachedEpisode]) -> UVTADataset:
+        return UVTADataset.for_model(eps, normalizer, config.model)
+
+    eval_ds = samples(heldout) if heldout else None
+    return _Data(samples(train_eps), eval_ds, normalizer, manifest)
 
 
 def _lr_lambda(warmup: int, total: int) -> Callable[[int], float]:

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = EpisodeCache(args.cache, FrameConfig(horizon=ck.config.model.horizon),
                          ck.config.model.image_size)  # fmt: skip
     episodes = load_episodes(held, cache, progress=lambda _m: None).episodes
-    data = UVTADataset(episodes, ck.normalizer)
+    data = UVTADataset.for_model(episodes, ck.normalizer, ck.config.model)
     model = UVTAPolicy(ck.config.model)
     model.load_state_dict(ck.ema_state)
     model.eval()
