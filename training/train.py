@@ -194,6 +194,7 @@ def prepare_data(options: TrainOptions, config: RunConfig, rank: int = 0) -> _Da
     used = {id(e) for e in train_eps}
     unused = [e for e in human + robot if id(e) not in used]
     manifest = _manifest({"train": train_eps, "heldout": heldout, "unused": unused}, options)
+
     def samples(eps: list[CachedEpisode]) -> UVTADataset:
         return UVTADataset.for_model(eps, normalizer, config.model)
 
