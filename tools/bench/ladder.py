@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="training seeds per variant (3)")
     p.add_argument("--rollouts", type=int, default=20, help="rollouts per policy (20)")
     p.add_argument("--overfit-steps", type=int, default=600, help="rung 2's steps (600)")
-    p.add_argument("--state-steps", type=int, default=3000, help="rung 1's steps (3000)")
+    p.add_argument("--state-steps", type=int, default=12000, help="rung 1's steps (12000)")
     p.add_argument("--out", type=Path, default=Path("ladder"), help="runs and rollouts (ladder/)")
     p.add_argument("--cache", type=Path, help="processed-episode cache")
     p.add_argument("--report", type=Path, default=Path("ladder.json"), help="runs as JSON")
