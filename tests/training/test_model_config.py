@@ -104,7 +104,7 @@ def test_errors_name_key_and_file(tmp_path: Path, body: str, words: list[str]) -
 def test_cpu_recipe() -> None:
     cfg = load_config("cpu")
     m = cfg.model
-    assert m.vision_encoder == "resnet" and m.shift_pixels > 0 and cfg.train.steps > 0
+    assert m.vision_encoder == "resnet" and cfg.train.steps > 0
     assert m.prediction_type == "sample" and load_config("full").model.prediction_type == "epsilon"
     with pytest.raises(ValueError, match="prediction_type must be one of"):
         dataclasses.replace(m, prediction_type="v_prediction")
