@@ -199,7 +199,7 @@ class UVTADataset(Dataset):
         self.episodes = episodes
         # Frame offsets of the history, oldest first; None: the present frame only.
         back = obs_stride * np.arange(obs_steps - 1, -1, -1, dtype=np.int64)
-        self.history = back if obs_steps > 1 else None
+        self.history_offsets = back if obs_steps > 1 else None
         self.normalizer = normalizer
         self.states = [episode_state(ep) for ep in episodes] if state else None
         eps, frames = [], []
@@ -241,7 +241,8 @@ class UVTADataset(Dataset):
             emb = ep.embodiment
             norm = self.normalizer.normalize
             # The observation fields' frames: (k,) or, with a history, (k, obs_steps).
-            fo = f if self.history is None else np.maximum(f[:, None] - self.history, 0)
+            back = self.history_offsets
+            fo = f if back is None else np.maximum(f[:, None] - back, 0)
             parts.setdefault("image", []).append(ep["images"][fo])
             parts.setdefault("tactile", []).append(norm(emb, "tactile", ep["tactile"][fo]))
             parts.setdefault("proprio", []).append(norm(emb, "proprio", ep["joints"][fo]))

@@ -33,7 +33,7 @@ from uvta.training.model import UVTAPolicy
 def first_step_clipped(model: UVTAPolicy, batch: dict[str, torch.Tensor]) -> float:
     """Share of the first DDIM step's clean estimate outside [-1, 1] before the clip."""
     cfg = model.cfg
-    cond = model.encode(batch["image"], batch["tactile"], batch.get("proprio"))
+    cond = model.encode(batch["image"], batch["tactile"], batch.get("proprio"), batch.get("state"))
     g = torch.Generator().manual_seed(0)
     x = torch.randn((cond.shape[0], cfg.horizon, cfg.action_dim), generator=g)
     t = ddim_timesteps(cfg.train_diffusion_steps, cfg.inference_steps)[0]
