@@ -22,6 +22,7 @@ CONFIG_DIR = Path(__file__).with_name("configs")
 PACKAGED = ("full", "cpu", "tiny")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 VISION_ENCODERS = ("vit", "resnet", "state")
+RESNET_STEMS = ("7x7", "deep")
 PREDICTION_TYPES = ("epsilon", "sample")
 
 
@@ -47,6 +48,10 @@ class ModelConfig:
     vision_encoder: str = "vit"
     resnet_widths: tuple[int, ...] = (32, 64, 128, 256)  # four stages of one basic block
     resnet_keypoints: int = 32  # dp: spatial soft-argmax keypoints
+    # The ResNet's stem: "7x7" is timm's single 7x7 convolution, which is 64 channels wide
+    # whatever the first stage's width (at 64 px it costs more than the rest of the encoder);
+    # "deep" is three 3x3 convolutions of resnet_widths[0] / 2, / 2 and resnet_widths[0].
+    resnet_stem: str = "7x7"
     shift_pixels: int = 0  # random shift of up to this many pixels, training only (dp: crop)
     tactile_dim: int = 20  # paper: VTPM token, 5 fingertips x 4 regions
     action_dim: int = 31  # paper: per step, wrist (first wrist_dim) then hand joints
@@ -117,6 +122,7 @@ class ModelConfig:
                 and len(self.resnet_widths) == 4,
                 "resnet_widths must be 4 multiples of 16 (GroupNorm of 16 channels a group)",
             ),
+            (self.resnet_stem in RESNET_STEMS, f"resnet_stem must be one of {RESNET_STEMS}"),
             (0 <= self.shift_pixels < self.image_size // 2, "shift_pixels must be in 0..S/2"),
             (1 <= self.obs_steps <= 8, "obs_steps must be between 1 and 8"),
             (1 <= self.obs_stride <= self.horizon, "obs_stride must be between 1 and horizon"),

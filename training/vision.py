@@ -65,9 +65,11 @@ def _resnet(cfg: ModelConfig) -> nn.Module:
     widths = tuple(cfg.resnet_widths)
     # Output stride 8 (the last two stages dilated, not strided): an 8 x 8 map at 64 px,
     # fine enough for the soft-argmax to say where the cup stands.
+    # timm's stem_width sets only a deep stem's width (its single 7x7 stem is always 64 wide).
+    stem = {"stem_type": "deep", "stem_width": widths[0] // 2} if cfg.resnet_stem == "deep" else {}
     trunk = ResNet(BasicBlock, [1, 1, 1, 1], num_classes=0, global_pool="", in_chans=3,
-                   stem_width=widths[0], channels=widths, output_stride=8,
-                   norm_layer=GroupNorm16)  # fmt: skip
+                   channels=widths, output_stride=8, norm_layer=GroupNorm16,
+                   **stem)  # fmt: skip
     keypoints = SpatialSoftArgmax(widths[-1], cfg.resnet_keypoints)
     head = nn.Sequential(nn.Linear(2 * cfg.resnet_keypoints, cfg.vit_embed_dim), nn.Mish())
     return nn.Sequential(trunk, keypoints, head)

@@ -1,9 +1,10 @@
 """`uvta-train --config cpu` end to end, kept working by one tiny run: the packaged CPU recipe
-(ResNet encoder, random shift, step budget) trains through the command line for a step
+(ResNet encoder, step budget) trains through the command line for a step
 budget, saves a policy, and that policy acts in the simulated robot."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.training.config import load_config
 from uvta.training.policy import PolicyRunner
-from uvta.training.vision import random_shift
+from uvta.training.vision import VisionEncoder, random_shift
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -34,6 +35,22 @@ def test_random_shift_moves_each_image_and_keeps_its_pixels() -> None:
                    for dy in range(5) for dx in range(5)]  # fmt: skip
         assert any(torch.equal(w, shifted[b]) for w in windows)
     assert torch.equal(random_shift(image, 0), image)
+
+
+def test_resnet_stems_have_the_widths_they_say() -> None:
+    """timm's single 7x7 stem is 64 wide whatever the first stage's width (so the "7x7" stem
+    of earlier checkpoints still loads); the deep stem follows resnet_widths[0]."""
+    m = dataclasses.replace(load_config("cpu").model, resnet_stem="deep")
+    deep = VisionEncoder(m).resnet[0]
+    widths = [c.out_channels for c in deep.conv1 if isinstance(c, torch.nn.Conv2d)]
+    assert widths == [m.resnet_widths[0] // 2, m.resnet_widths[0] // 2, m.resnet_widths[0]]
+    assert deep.layer1[0].downsample is None  # the stem already has the stage's width
+    wide = VisionEncoder(dataclasses.replace(m, resnet_stem="7x7")).resnet[0]
+    assert wide.conv1.out_channels == 64 and wide.conv1.kernel_size == (7, 7)
+    image = torch.zeros(2, 3, m.image_size, m.image_size, dtype=torch.uint8)
+    assert VisionEncoder(m)(image).shape == (2, m.vit_embed_dim)
+    with pytest.raises(ValueError, match="resnet_stem must be one of"):
+        dataclasses.replace(m, resnet_stem="5x5")
 
 
 def test_the_cpu_recipe_trains_for_a_step_budget_and_acts(
