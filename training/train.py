@@ -28,7 +28,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from uvta.training.cache import CachedEpisode, EpisodeCache
-from uvta.training.config import RunConfig
+from uvta.training.config import RunConfig, TrainConfig
 from uvta.training.dataset import (
     DatasetError,
     EpisodeSet,
@@ -293,17 +293,23 @@ def _pick_device(options: TrainOptions, local_rank: int) -> torch.device:
     return device
 
 
+def make_optimizer(
+    model: torch.nn.Module, tc: TrainConfig, device: torch.device
+) -> torch.optim.AdamW:
+    """The run's AdamW. Its fused kernel updates every tensor in one pass: on a CPU a quarter
+    of the per-tensor loop's time, a fifth of the CPU recipe's step."""
+    return torch.optim.AdamW(model.parameters(), lr=tc.lr, betas=tuple(tc.adam_betas),  # type: ignore[arg-type]
+                             eps=tc.adam_eps, weight_decay=tc.weight_decay,
+                             fused=device.type in ("cpu", "cuda"))  # fmt: skip
+
+
 def _build(config: RunConfig, data: _Data, device: torch.device, rank: int, world: int) -> _Run:
     """Model, EMA, AdamW, the balanced sampler and loader, the warm-up + cosine schedule."""
     tc = config.train
     model = UVTAPolicy(config.model).to(device)
     ema = EMA(model, tc.ema_power, tc.ema_inv_gamma, tc.ema_min_decay, tc.ema_max_decay,
               tc.ema_update_after_step)  # fmt: skip
-    # The fused kernel updates every tensor in one pass: on a CPU a quarter of the per-tensor
-    # loop's time, a fifth of the CPU recipe's step.
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, betas=tuple(tc.adam_betas),
-                                  eps=tc.adam_eps, weight_decay=tc.weight_decay,
-                                  fused=device.type in ("cpu", "cuda"))  # fmt: skip
+    optimizer = make_optimizer(model, tc, device)
     sampler = BalancedSampler(data.train.embodiment_of, seed=tc.seed, rank=rank, world_size=world)
     workers = min(tc.num_workers, os.cpu_count() or 1)  # more than cores only slows loading
     loader = DataLoader(

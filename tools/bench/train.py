@@ -29,6 +29,7 @@ from uvta.training.dataset import UVTADataset, collate_batch, fit_normalizer, lo
 from uvta.training.ema import EMA
 from uvta.training.model import UVTAPolicy
 from uvta.training.sampler import BalancedSampler
+from uvta.training.train import make_optimizer
 
 
 @dataclass
@@ -84,8 +85,7 @@ def bench_training(
 ) -> tuple[float, float, float]:  # fmt: skip
     """(seconds per step, seconds waiting for the loader per step, samples per step)."""
     t = cfg.train
-    opt = torch.optim.AdamW(model.parameters(), lr=t.lr, betas=t.adam_betas,  # type: ignore[arg-type]
-                            eps=t.adam_eps, weight_decay=t.weight_decay)  # fmt: skip
+    opt = make_optimizer(model, t, device)
     ema = EMA(model, t.ema_power, t.ema_inv_gamma, t.ema_min_decay, t.ema_max_decay)
     model.train()
     batches = iter(loader)

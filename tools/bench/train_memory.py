@@ -22,12 +22,13 @@ def _step(config_name: str, batch: int) -> None:
     from uvta.training.config import load_config
     from uvta.training.ema import EMA
     from uvta.training.model import UVTAPolicy
+    from uvta.training.train import make_optimizer
 
     cfg = load_config(config_name)
     m = cfg.model
     model = UVTAPolicy(m)
     ema = EMA(model)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = make_optimizer(model, cfg.train, torch.device("cpu"))
     h = m.horizon
     mask = torch.ones(batch, h, dtype=torch.bool)
     data = {
