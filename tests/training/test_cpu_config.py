@@ -1,6 +1,6 @@
 """`uvta-train --config cpu` end to end, kept working by one tiny run: the packaged CPU recipe
-(ResNet encoder, step budget) trains through the command line for a step
-budget, saves a policy, and that policy acts in the simulated robot."""
+(ResNet encoder with a deep stem, two-frame history, step budget) trains through the command
+line for a step budget, saves a policy, and that policy acts in the simulated robot."""
 
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def test_random_shift_moves_each_image_and_keeps_its_pixels() -> None:
 def test_resnet_stems_have_the_widths_they_say() -> None:
     """timm's single 7x7 stem is 64 wide whatever the first stage's width (so the "7x7" stem
     of earlier checkpoints still loads); the deep stem follows resnet_widths[0]."""
-    m = dataclasses.replace(load_config("cpu").model, resnet_stem="deep")
+    m = load_config("cpu").model
+    assert m.resnet_stem == "deep"
     deep = VisionEncoder(m).resnet[0]
     widths = [c.out_channels for c in deep.conv1 if isinstance(c, torch.nn.Conv2d)]
     assert widths == [m.resnet_widths[0] // 2, m.resnet_widths[0] // 2, m.resnet_widths[0]]
