@@ -18,11 +18,14 @@ Goals are planned in the cup's frame for the carrying phases (the grasp the hand
 achieved, measured after the lift, maps cup poses to wrist poses), so a cup gripped a few
 millimetres off still ends up over the bowl.
 
-No pose the demonstrator rests or turns back in is one it passes on the way there: an empty
-cup goes back onto its place turned about its own axis (SET_DOWN_YAW), so the hand that
-lets it go, and then rises above every start (AWAY_Z), is never where the grasp was. A policy
-sees only the present; where "the cup gripped on the table, about to lift" and "... about to
-let go" were one state, it could only guess which came next.
+No state the demonstrator turns back in is one it passes on the way there: an empty cup goes
+back onto its place turned about its own axis (SET_DOWN_YAW), so the hand that lets it go,
+and then rises above every start (AWAY_Z), is never where the grasp was; and it goes back
+down in a lighter grip (PUT_BACK_SQUEEZE), so the pads read about half what they read on the
+way up. A policy sees little of the past; where "an empty cup gripped just above the table,
+lifting" and "... setting it down" were one state (the turn is all but invisible on a plain
+table), it could only guess which came next, and a policy that guessed "setting it down" let
+go of cups it had just gripped.
 """
 
 from __future__ import annotations
@@ -51,6 +54,10 @@ Q_WRAP = np.array([1.0, 0.0, 0.8, 0.0, 1.0, 1.5, 0.0, 1.5, 1.2, 1.5, 0.0, 1.5, 1
                    1.5, 0.0, 1.5, 1.2, 0.2, 1.5, 0.0, 1.5, 1.2])  # fmt: skip
 CLOSE_RATE = 1.0 / 25.0  # closure per control period while a finger seeks the cup
 SQUEEZE = 0.12  # closure added after first touch
+#: Closure past first touch that an empty cup goes back down in (a light cup needs little):
+#: the pads then read about 560 where the lift read about 1,300 (VTPM token sums, measured).
+PUT_BACK_SQUEEZE = 0.02
+RELAX_S = 0.3  # the grip eases to it over this long, high above the table
 TOUCH_N = 0.2  # a pad "touches" above this deformation force
 LIFT = 0.10  # m
 POUR_ANGLE = 1.9  # rad the cup tilts over the bowl
@@ -281,6 +288,11 @@ class ScriptedController:
             if held_s >= POUR_S:
                 self._next(Phase.UNTILT)
             return step_towards(now, self.goals[Phase.TILT], MOTIONS[Phase.TILT]), self._hand()
+        if self.phase is Phase.LOWER:
+            touched = self.touched >= 0  # a finger that never touched keeps its closure
+            loose = np.where(touched, self.touched + PUT_BACK_SQUEEZE, self.closure)
+            ease = (SQUEEZE - PUT_BACK_SQUEEZE) / (RELAX_S * CONTROL_HZ)
+            self.closure = np.maximum(np.minimum(self.closure, loose), self.closure - ease)
         if self.phase is Phase.RELEASE:
             if self._held is None:
                 self._held = self.closure.copy()

@@ -81,21 +81,27 @@ def test_each_command_is_computed_from_the_measured_pose() -> None:
     assert ctl.phase is not Phase.REACH  # it got to the pre-grasp all the same
 
 
-def test_the_hand_lets_go_and_rests_where_it_never_was_on_the_way() -> None:
-    # A policy sees only the present: "gripping the cup on the table, about to lift" and
+def test_the_put_back_is_told_from_the_grasp_and_the_lift() -> None:
+    # A policy sees little of the past: "gripping the cup on the table, about to lift" and
     # "... about to let go" must not be one state. The empty cup goes back turned about its
     # axis, so every pose of the let-go is well away (in turn) from every pose of the grasp,
-    # and the hand then rests above every start the scenes draw.
+    # and the hand then rests above every start the scenes draw; and it goes down in a
+    # lighter grip, so near the table the pads tell the way down from the way up.
     robot = SimRobot(render=False)
     lay = next(Layout.sample(s) for s in range(3000, 3100) if not Layout.sample(s).full)
     robot.reset(lay, start_pose(lay), Q_OPEN)
     ctl = ScriptedController(robot)
     poses: dict[Phase, list[np.ndarray]] = {}
+    near_table: dict[Phase, list[float]] = {Phase.LIFT: [], Phase.LOWER: []}
     for _ in range(round(7.5 * 30)):
         wrist, q = ctl.command()
         poses.setdefault(ctl.phase, []).append(robot.last.wrist.copy())
         robot.step(wrist, q)
+        if ctl.phase in near_table and 0.002 < robot.sim.cup_pose()[2, 3] < 0.03:
+            near_table[ctl.phase].append(float(robot.last.token.sum()))
     assert ctl.phase is Phase.AWAY and score_rollout(robot.log).score == Fraction(1)
+    assert near_table[Phase.LIFT] and near_table[Phase.LOWER]
+    assert max(near_table[Phase.LOWER]) < 0.6 * min(near_table[Phase.LIFT])
     grasp = poses[Phase.APPROACH] + poses[Phase.CLOSE]
     for pose in poses[Phase.RELEASE]:
         turn = [Rotation.from_matrix(pose[:3, :3] @ g[:3, :3].T).magnitude() for g in grasp]
