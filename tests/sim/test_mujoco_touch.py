@@ -6,18 +6,29 @@ from __future__ import annotations
 import numpy as np
 
 from uvta.hand import FINGERS
-from uvta.sim.mujoco_controller import run_scripted
+from uvta.sim.mujoco_controller import DURATION_S, Q_OPEN, Phase, ScriptedController, start_pose
 from uvta.sim.mujoco_robot import SimRobot
-from uvta.sim.mujoco_task import BOWL_AT, CUP_HOME, Layout
+from uvta.sim.mujoco_task import BOWL_AT, CONTROL_HZ, CUP_HOME, Layout
 from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH, WaveTactileEmulator
 from uvta.training.vtpm import Vtpm
 
 
 def _held_tokens(full: bool) -> np.ndarray:
-    """Tokens while the lifted cup is held still (3.6-4.0 s of the scripted demonstration)."""
+    """Tokens while the lifted cup is held still: the demonstrator's weighing, after its
+    first 0.3 s (the phase, not a clock window: what follows differs with the fill)."""
     robot = SimRobot(render=False)
-    run_scripted(robot, Layout(CUP_HOME + np.array([0.01, -0.01]), BOWL_AT, full), duration_s=4.0)
-    return np.array([s.token for s in robot.log.steps if 3.6 <= s.t <= 4.0])
+    layout = Layout(CUP_HOME + np.array([0.01, -0.01]), BOWL_AT, full)
+    robot.reset(layout, start_pose(layout), Q_OPEN)
+    ctl = ScriptedController(robot)
+    tokens = []
+    for _ in range(round(DURATION_S * CONTROL_HZ)):
+        wrist, q = ctl.command()
+        if ctl.phase is Phase.WEIGH and ctl.phase_k / CONTROL_HZ > 0.3:
+            tokens.append(robot.last.token.copy())
+        if ctl.decision is not None:
+            return np.array(tokens)
+        robot.step(wrist, q)
+    raise AssertionError("the demonstrator never weighed the cup")
 
 
 def test_a_full_cup_presses_the_fingertips_harder() -> None:
