@@ -64,8 +64,9 @@ POUR_ANGLE = 1.9  # rad the cup tilts over the bowl
 SET_DOWN_YAW = 0.6  # rad an empty cup is turned about its axis as it goes back down
 SET_DOWN_Z = 0.004  # m: the cup's base this high over the table (the table stops it)
 #: Token-sum rise (VTPM units) from before to after the lift above which the cup is full
-#: (measured: empty cups read about -9, full ones 70 to 90).
-FULL_RISE = 30.0
+#: (measured over 60 demonstrations, half of them pushed: empty cups read 4 to 21, full ones
+#: 59 to 88; the quick lift leaves an empty cup's grip a little firmer than on the table).
+FULL_RISE = 40.0
 DURATION_S = 8.0
 
 
@@ -141,7 +142,12 @@ class Motion:
 MOTIONS = {
     Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
-    Phase.LIFT: Motion(0.35, 0.8, 0.003, np.radians(1.5), 1.5),
+    # The lift is quick: the wrist rises about 87 of its 100 mm in the 8 periods a policy
+    # executes of one chunk (53 mm at 0.35 m/s). A policy cannot see how high it has lifted
+    # (the held cup stays where it was in the wrist camera's view, the horizon too), so one
+    # that replans half-way up reads "lifted" and holds there, then carries the cup to the
+    # bowl 4-6 cm too low and knocks it out of the hand on the bowl's rim.
+    Phase.LIFT: Motion(0.6, 0.8, 0.003, np.radians(1.5), 1.5),
     Phase.CARRY: Motion(0.45, 1.5, 0.005, np.radians(2.0), 2.0),
     Phase.TILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
     Phase.UNTILT: Motion(0.45, 4.0, 0.006, np.radians(3.0), 1.5),
