@@ -133,3 +133,22 @@ def test_pushes_near_the_cup_are_millimetres_and_the_weighing_is_never_pushed() 
             robot.step(wrist, q, executed)
         assert score_rollout(robot.log).score == Fraction(1)
     assert 0.0002 < max(near) < 0.005  # per period; a bump there is 11 mm at most in all
+
+
+def test_the_lift_is_mostly_done_within_one_executed_chunk() -> None:
+    # A policy cannot see how high it has lifted the cup (it stays where it was in the wrist
+    # camera's view): one that replans half-way up holds there. So the demonstrator's lift
+    # covers most of its height within the 8 periods a policy executes of one chunk.
+    robot = SimRobot(render=False)
+    full = next(Layout.sample(s) for s in range(3000, 3100) if Layout.sample(s).full)
+    empty = next(Layout.sample(s) for s in range(3000, 3100) if not Layout.sample(s).full)
+    for lay in (full, empty):
+        robot.reset(lay, start_pose(lay), Q_OPEN)
+        ctl = ScriptedController(robot)
+        heights: list[float] = []
+        while len(heights) < 9:
+            wrist, q = ctl.command()
+            robot.step(wrist, q)
+            if ctl.phase is Phase.LIFT or heights:
+                heights.append(float(robot.last.wrist[2, 3]))
+        assert heights[8] - heights[0] > 0.75 * (ctl.lifted[2, 3] - ctl.grasp[2, 3])
