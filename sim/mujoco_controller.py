@@ -146,8 +146,9 @@ MOTIONS = {
     # The reach slows as it nears the pre-grasp (a third of the way left per period: its
     # last eight periods sink 2.4 mm to 0.6 mm each, where at full share they sank 5.5 mm
     # up to its last): a policy that stops it a period or two late then ends a millimetre
-    # or two off, not a centimetre low (trained policies ended it 15-25 mm below the
-    # grasp in 7 of 20 rollouts, and the hand then closed on the table or a tilted cup).
+    # or two off, not a centimetre low (six trained policies ended it more than 10 mm below
+    # the grasp in 25 of 120 rollouts, and the hand then closed on the table or a tilted
+    # cup; trained on demonstrations that slow, one did so in none of 20).
     Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0, gain=0.3),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
     # The lift is quick: the wrist rises about 87 of its 100 mm in the 8 periods a policy
