@@ -148,8 +148,8 @@ MOTIONS = {
     # up to its last): a policy that stops it a period or two late then ends a millimetre
     # or two off, not a centimetre low (six trained policies ended it more than 10 mm below
     # the grasp in 25 of 120 rollouts, and the hand then closed on the table or a tilted
-    # cup; trained on demonstrations that slow, two did so in 0 and 2 of 20, but one of them
-    # stopped the reach 15-20 mm high instead in 9 of 20: README, the ladder).
+    # cup; trained on demonstrations that slow, two did so in 0 and 2 of 20, but 9 of the
+    # second's 20 never gripped, and the one traced had stopped 15-20 mm high: README).
     Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0, gain=0.3),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
     # The lift is quick: the wrist rises about 87 of its 100 mm in the 8 periods a policy
