@@ -133,9 +133,6 @@ class Motion:
     arrive_m: float
     arrive_rad: float
     timeout_s: float
-    #: Share of the way left that one period covers at most (within the speed limits): below
-    #: 1 the motion slows as it nears its goal.
-    gain: float = 1.0
 
 
 #: Motion phases: the command is one control period's step from the measured pose towards the
@@ -143,14 +140,7 @@ class Motion:
 #: about 55-80% of that), so wherever the wrist is pushed the next command heads for the goal
 #: from there (DART needs exactly this). A phase that has not arrived by its timeout moves on.
 MOTIONS = {
-    # The reach slows as it nears the pre-grasp (a third of the way left per period: its
-    # last eight periods sink 2.4 mm to 0.6 mm each, where at full share they sank 5.5 mm
-    # up to its last): a policy that stops it a period or two late then ends a millimetre
-    # or two off, not a centimetre low (six trained policies ended it more than 10 mm below
-    # the grasp in 25 of 120 rollouts, and the hand then closed on the table or a tilted
-    # cup; trained on demonstrations that slow, two did so in 0 and 2 of 20, but 9 of the
-    # second's 20 never gripped, and the one traced had stopped 15-20 mm high: README).
-    Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0, gain=0.3),
+    Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
     # The lift is quick: the wrist rises about 87 of its 100 mm in the 8 periods a policy
     # executes of one chunk (53 mm at 0.35 m/s). A policy cannot see how high it has lifted
@@ -164,6 +154,7 @@ MOTIONS = {
     Phase.LOWER: Motion(0.25, 1.5, 0.002, np.radians(1.5), 1.5),
     Phase.AWAY: Motion(0.25, 0.8, 0.003, np.radians(1.5), 2.0),
 }
+GAIN = 1.0  # of the remaining way per period, within the speed limits
 REST_M, REST_RAD = 0.0005, np.radians(0.2)  # per control period: the wrist has stopped
 STALL_M, STALL_RAD = 0.025, np.radians(15.0)  # ... this near its goal: as near as it gets
 CLOSE_S, WEIGH_S, POUR_S, RELEASE_S = 1.0, 0.7, 0.8, 0.5
@@ -186,7 +177,7 @@ def step_towards(current: np.ndarray, goal: np.ndarray, motion: Motion) -> np.nd
     dist = float(np.linalg.norm(d))
     rel = Rotation.from_matrix(goal[:3, :3] @ current[:3, :3].T).as_rotvec()
     angle = float(np.linalg.norm(rel))
-    share = motion.gain
+    share = GAIN
     if dist > 1e-9:
         share = min(share, motion.speed * dt / dist)
     if angle > 1e-9:

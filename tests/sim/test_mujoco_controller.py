@@ -153,19 +153,3 @@ def test_the_lift_is_mostly_done_within_one_executed_chunk() -> None:
                 heights.append(float(robot.last.wrist[2, 3]))
         assert heights[8] - heights[0] > 0.75 * (ctl.lifted[2, 3] - ctl.grasp[2, 3])
 
-
-def test_the_reach_slows_as_it_nears_the_pre_grasp() -> None:
-    # A policy that stops the reach a period or two late must end a millimetre or two off,
-    # not a centimetre low: the reach's last commanded steps are short.
-    robot = SimRobot(render=False)
-    lay = Layout.sample(3000)
-    robot.reset(lay, start_pose(lay), Q_OPEN)
-    ctl = ScriptedController(robot)
-    steps: list[float] = []
-    while ctl.phase is Phase.REACH:
-        before = robot.sim.wrist_pose()[:3, 3]
-        wrist, q = ctl.command()
-        steps.append(float(np.linalg.norm(wrist[:3, 3] - before)))
-        robot.step(wrist, q)
-    assert max(steps) > 0.01  # it moves at speed while far away
-    assert max(steps[-4:]) < 0.003
