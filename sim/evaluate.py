@@ -27,7 +27,7 @@ from uvta.archive.topics import CAMERA_IMAGE
 from uvta.numbers import check_number
 from uvta.outputs import OutputError
 from uvta.sim.milestones import TASK, Score, decision, score_rollout
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import CONTROL_HZ, Layout
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_log
@@ -112,7 +112,7 @@ def evaluate(
     seeds = options.scenes or tuple(scene_seed(options.seed, i) for i in range(options.rollouts))
     for i, layout_seed in enumerate(seeds):
         layout = Layout.sample(layout_seed)
-        robot.reset(layout, start_pose(layout), Q_OPEN)
+        start_episode(robot, layout)
         runner.reset(seed=options.seed * 10_000 + i)
         for _ in range(updates):
             chunk = runner.act(robot.observe())

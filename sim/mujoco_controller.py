@@ -99,6 +99,12 @@ def start_pose(layout: Layout) -> np.ndarray:
     return w
 
 
+def start_episode(robot: SimRobot, layout: Layout) -> None:
+    """Reset `robot` to `layout` with the wrist at its start pose and the hand open: where
+    every demonstration and every rollout begins."""
+    robot.reset(layout, start_pose(layout), Q_OPEN)
+
+
 @dataclass
 class Decision:
     """What the demonstrator concluded from touch."""
@@ -330,7 +336,7 @@ def run_scripted(
     """Reset `robot` to `layout` and play one scripted demonstration of `duration_s`; with
     `noise`, the executed wrist is perturbed (DART) while the demonstrator's command is
     logged."""
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     ctl = ScriptedController(robot)
     injector = NoiseInjector(noise, noise_seed) if noise is not None else None
     dt = 1.0 / CONTROL_HZ

@@ -10,7 +10,13 @@ from scipy.spatial.transform import Rotation
 
 from uvta.sim.command_noise import CommandNoise, NoiseInjector
 from uvta.sim.milestones import score_rollout
-from uvta.sim.mujoco_controller import Q_OPEN, Phase, ScriptedController, run_scripted, start_pose
+from uvta.sim.mujoco_controller import (
+    Phase,
+    ScriptedController,
+    run_scripted,
+    start_episode,
+    start_pose,
+)
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 
@@ -68,7 +74,7 @@ def test_each_command_is_computed_from_the_measured_pose() -> None:
     # (each within one step of the measured pose), and the reach still arrives.
     robot = SimRobot(render=False)
     lay = Layout.sample(7)
-    robot.reset(lay, start_pose(lay), Q_OPEN)
+    start_episode(robot, lay)
     ctl = ScriptedController(robot)
     shove = np.eye(4)
     shove[:3, 3] = [0.0, 0.004, 0.0]  # 4 mm sideways per period for 10 periods
@@ -89,7 +95,7 @@ def test_the_put_back_is_told_from_the_grasp_and_the_lift() -> None:
     # lighter grip, so near the table the pads tell the way down from the way up.
     robot = SimRobot(render=False)
     lay = next(Layout.sample(s) for s in range(3000, 3100) if not Layout.sample(s).full)
-    robot.reset(lay, start_pose(lay), Q_OPEN)
+    start_episode(robot, lay)
     ctl = ScriptedController(robot)
     poses: dict[Phase, list[np.ndarray]] = {}
     near_table: dict[Phase, list[float]] = {Phase.LIFT: [], Phase.LOWER: []}
@@ -119,7 +125,7 @@ def test_pushes_near_the_cup_are_millimetres_and_the_weighing_is_never_pushed() 
     near: list[float] = []
     for i in range(4):
         lay = Layout.sample(4000 + i)
-        robot.reset(lay, start_pose(lay), Q_OPEN)
+        start_episode(robot, lay)
         ctl = ScriptedController(robot)
         injector = NoiseInjector(CommandNoise(), 4000 + i)
         for _ in range(240):
@@ -143,7 +149,7 @@ def test_the_lift_is_mostly_done_within_one_executed_chunk() -> None:
     full = next(Layout.sample(s) for s in range(3000, 3100) if Layout.sample(s).full)
     empty = next(Layout.sample(s) for s in range(3000, 3100) if not Layout.sample(s).full)
     for lay in (full, empty):
-        robot.reset(lay, start_pose(lay), Q_OPEN)
+        start_episode(robot, lay)
         ctl = ScriptedController(robot)
         heights: list[float] = []
         while len(heights) < 9:
@@ -152,4 +158,3 @@ def test_the_lift_is_mostly_done_within_one_executed_chunk() -> None:
             if ctl.phase is Phase.LIFT or heights:
                 heights.append(float(robot.last.wrist[2, 3]))
         assert heights[8] - heights[0] > 0.75 * (ctl.lifted[2, 3] - ctl.grasp[2, 3])
-

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from uvta.sim.milestones import score_rollout
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.sim.robot_episodes import RobotSimOptions, session_metadata, write_robot_episode
@@ -33,7 +33,7 @@ def test_replayed_training_actions_succeed(seed: int, tmp_path: Path) -> None:
     span = episode_frames(read_streams(path), FrameConfig()).spans[0]
     layout = Layout.sample(seed)
     robot = SimRobot(render=False)
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     for k in range(0, len(span.times_ns), EXECUTE):
         chunk = span.action[k].astype(float)  # what training asks the policy to output here
         targets = anchor_targets(robot.last.wrist, chunk[:EXECUTE, :9])

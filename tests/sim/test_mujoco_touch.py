@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from uvta.hand import FINGERS
-from uvta.sim.mujoco_controller import DURATION_S, Q_OPEN, Phase, ScriptedController, start_pose
+from uvta.sim.mujoco_controller import DURATION_S, Phase, ScriptedController, start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import BOWL_AT, CONTROL_HZ, CUP_HOME, Layout
 from uvta.sim.wave_tactile import MAP_HEIGHT, MAP_WIDTH, WaveTactileEmulator
@@ -18,7 +18,7 @@ def _held_tokens(full: bool) -> np.ndarray:
     first 0.3 s (the phase, not a clock window: what follows differs with the fill)."""
     robot = SimRobot(render=False)
     layout = Layout(CUP_HOME + np.array([0.01, -0.01]), BOWL_AT, full)
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     ctl = ScriptedController(robot)
     tokens = []
     for _ in range(round(DURATION_S * CONTROL_HZ)):

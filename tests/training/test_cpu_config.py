@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.training.config import load_config
@@ -73,6 +73,6 @@ def test_the_cpu_recipe_trains_for_a_step_budget_and_acts(
     assert cfg.model == load_config("cpu").model
     robot = SimRobot(320, 240, render=True)
     layout = Layout.sample(5)
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     chunk = runner.act(robot.observe())
     assert chunk.wrist_targets.shape == (16, 4, 4) and np.isfinite(chunk.joint_targets).all()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.training.cache import EpisodeCache
@@ -77,7 +77,7 @@ def test_the_runner_keeps_its_last_updates_and_refuses_another_period(episodes: 
     runner = PolicyRunner(model, norm, cfg, RunnerOptions(execute_steps=8, device="cpu"))
     robot = SimRobot(320, 240, render=True)
     layout = Layout.sample(5)
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     runner.reset()
     first = robot.observe()
     chunk = runner.act(first)

@@ -12,7 +12,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from uvta.hand import JOINT_LOWER, JOINT_UPPER
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import Q_OPEN, start_episode
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.training.cache import square_rgb
@@ -138,7 +138,7 @@ def sim_robot(seed: int = 0) -> SimRobot:
     """The MuJoCo robot at the start of a rollout in the scene of `seed`."""
     robot = SimRobot()
     layout = Layout.sample(seed)
-    robot.reset(layout, start_pose(layout), Q_OPEN)
+    start_episode(robot, layout)
     return robot
 
 
