@@ -66,7 +66,7 @@ def test_the_cpu_recipe_trains_for_a_step_budget_and_acts(
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=500)
     assert done.returncode == 0, done.stderr
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
-    assert max(r["step"] for r in log) == 3  # the budget, not the config's 6,000
+    assert max(r["step"] for r in log) == 3  # the budget, not the config's 10,000
     runner = PolicyRunner.load(out / "policy")
     cfg = runner.config
     assert cfg.model.vision_encoder == "resnet" and cfg.train.lr == 5e-4
