@@ -146,6 +146,8 @@ class Motion:
 #: about 55-80% of that), so wherever the wrist is pushed the next command heads for the goal
 #: from there (DART needs exactly this). A phase that has not arrived by its timeout moves on.
 MOTIONS = {
+    # The reach covers the whole way left within its speed limit, up to its last period: a
+    # reach that slowed near the pre-grasp let trained policies stop it 15-20 mm high (README).
     Phase.REACH: Motion(0.35, 1.5, 0.004, np.radians(1.5), 2.0),
     Phase.APPROACH: Motion(0.15, 0.8, 0.002, np.radians(1.0), 1.5),
     # The lift is quick: the wrist rises about 87 of its 100 mm in the 8 periods a policy
