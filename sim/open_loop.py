@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from uvta.archive.reader import open_episode
-from uvta.sim.mujoco_controller import Q_OPEN, start_pose
+from uvta.sim.mujoco_controller import start_episode, start_pose
 from uvta.sim.mujoco_robot import SimRobot
 from uvta.sim.mujoco_task import Layout
 from uvta.training.streams import read_streams
@@ -56,9 +56,8 @@ def nearest_demonstration(layout: Layout, demos: list[Demonstration]) -> Demonst
 
 def replay(robot: SimRobot, layout: Layout, demo: Demonstration) -> None:
     """Reset `robot` to `layout` and play `demo`'s commands from this scene's start."""
-    start = start_pose(layout)
-    moved = start @ np.linalg.inv(start_pose(demo.layout))  # demo start -> this start
-    robot.reset(layout, start, Q_OPEN)
+    moved = start_pose(layout) @ np.linalg.inv(start_pose(demo.layout))  # demo -> this start
+    start_episode(robot, layout)
     for wrist, q in zip(demo.wrist_commands, demo.joint_commands, strict=True):
         robot.step(moved @ wrist, q)
 
